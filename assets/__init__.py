@@ -1,0 +1,1 @@
+"""MJCF templates, tables and catalogues shipped with exolift (package data)."""

@@ -1,0 +1,1 @@
+"""Experiments: the command line, trials, campaigns and their analysis."""

@@ -1,0 +1,1 @@
+"""Physical models and simulation: subjects, human, exoskeleton, boxes, scenes."""
