@@ -484,6 +484,8 @@ def _human_mjcf(subject: Subject, *, length_ranges: dict[str, tuple[float, float
                   fromto="0.01 0 0 {0.015 * s:.9g} 0 {0.08 * s:.9g}" size="{0.05 * s:.9g}"/>
             <geom name="head_visual" class="visual" type="ellipsoid" material="skin"
                   pos="{0.03 * s:.9g} 0 {head.length_m - 0.105 * s:.9g}" size="{0.1 * s:.9g} {0.078 * s:.9g} {0.105 * s:.9g}"/>
+            <geom name="nose_visual" class="visual" type="ellipsoid" material="skin"
+                  pos="{0.128 * s:.9g} 0 {head.length_m - 0.12 * s:.9g}" size="{0.018 * s:.9g} {0.012 * s:.9g} {0.022 * s:.9g}"/>
             <geom name="head_collision" class="body_collision" type="sphere"
                   pos="{0.03 * s:.9g} 0 {head.length_m - 0.105 * s:.9g}" size="{0.09 * s:.9g}"/>
             <site name="vertex" class="landmark" pos="{0.03 * s:.9g} 0 {head.length_m:.9g}"/>

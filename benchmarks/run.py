@@ -1,0 +1,36 @@
+"""``exolift bench``: run every benchmark and print its figures (optionally write JSON)."""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+from benchmarks import bench_physics
+
+
+def main(*, out: Path | None = None) -> int:
+    results = {
+        "machine": platform.processor() or platform.machine(),
+        "physics": bench_physics.run(),
+    }
+    p = results["physics"]
+    print("physics (single thread, raw mj_step under small random controls):")
+    for name, r in p.items():
+        print(
+            f"  {name:26s} nv={r['nv']:3d} dt={r['timestep_s'] * 1e3:.1f} ms  "
+            f"{r['mj_step_per_s']:9.0f} steps/s"
+        )
+    f = p["scene_full"]
+    print(
+        f"  full scene: {f['realtime_factor']:.1f}x real time, "
+        f"{f['ratio_to_cmu']:.2f}x the CMU humanoid's step rate"
+    )
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
