@@ -96,6 +96,11 @@ def exo_spec(subject: Subject, config: ExoConfig | None = None) -> mujoco.MjSpec
         spec.body(name).pos = np.asarray(spec.body(name).pos) - offset
     for side in ("l", "r"):
         spec.body(f"cuff_{side}").pos = np.asarray(spec.body(f"cuff_{side}").pos) - offset
+    # The motor: one source of truth for its constants (the XML's values are placeholders).
+    spec.joint("motor").armature = ROTOR_INERTIA_KG_M2 * GEAR_RATIO**2
+    motor = spec.actuator("motor")
+    motor.gear = [MOTOR_TORQUE_CONSTANT_NM_A * GEAR_RATIO, 0, 0, 0, 0, 0]
+    motor.ctrlrange = [-MAX_CURRENT_A, MAX_CURRENT_A]
     tendon = spec.tendon("sea")
     tendon.stiffness = [config.sea_stiffness_nm_rad, 0.0, 0.0]
     tendon.damping = [config.sea_damping_nms_rad, 0.0, 0.0]

@@ -92,10 +92,6 @@ class MuscleDef:
     path: tuple[dict, ...]
     spans: tuple[MuscleSpan, ...]
 
-    @property
-    def bilateral(self) -> bool:
-        return True
-
 
 @cache
 def muscle_catalogue() -> tuple[dict, tuple[MuscleDef, ...]]:
@@ -328,7 +324,7 @@ def _human_mjcf(subject: Subject, *, length_ranges: dict[str, tuple[float, float
         return "".join(extra.get(body, []))
 
     # Trunk shapes: ellipsoid semi-axes of the reference subject (m).
-    pel_com = (0.0 - x_l5 * 0.0, 0.0, (1 - pel.com_fraction) * pel.length_m)
+    pel_com = (0.0, 0.0, (1 - pel.com_fraction) * pel.length_m)
     mid_com = (-x_l5, 0.0, (1 - mid.com_fraction) * mid.length_m)
     upt_com = (-x_l5, 0.0, (1 - upt.com_fraction) * upt.length_m)
     head_com = (0.02 * s, 0.0, (1 - head.com_fraction) * head.length_m)

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from sim.anthropometry import Subject
-from sim.boxes import BoxPlacement, Catalogue, load_catalogue
+from sim.boxes import BoxPlacement, Catalogue, add_box, load_catalogue
 from sim.exo import ExoConfig, couple, exo_spec
 from sim.human import human_mjcf, landmarks
 from sim.paths import asset_path
@@ -163,8 +163,6 @@ def build_spec(subject: Subject, config: SceneConfig | None = None) -> mujoco.Mj
 
     boxes = default_boxes() if config.boxes is None else config.boxes
     if boxes:
-        from sim.boxes import add_box
-
         catalogue = load_catalogue()
         for placement in boxes:
             add_box(spec, placement=placement, catalogue=catalogue)

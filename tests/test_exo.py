@@ -106,6 +106,11 @@ def test_motor_reflected_inertia_is_rotor_times_gear_squared(mean_subject):
         ROTOR_INERTIA_KG_M2 * GEAR_RATIO**2, rel=1e-3
     )
     assert model.actuator("motor").gear[0] == pytest.approx(MOTOR_TORQUE_CONSTANT_NM_A * GEAR_RATIO)
+    # 30 Nm nominal assistance is reachable within the current limit
+    from sim.exo import MAX_CURRENT_A, NOMINAL_ASSIST_TORQUE_NM
+
+    assert model.actuator("motor").ctrlrange[1] == MAX_CURRENT_A
+    assert MAX_CURRENT_A * model.actuator("motor").gear[0] > NOMINAL_ASSIST_TORQUE_NM
 
 
 def test_exo_mass_is_documented(mean_subject):

@@ -115,7 +115,9 @@
     </fixed>
   </tendon>
   <actuator>
-    <!-- Motor current (A) -> gearbox output torque (Nm): gear = Kt * N = 0.1 Nm/A * 36 -->
+    <!-- Motor current (A) -> gearbox output torque (Nm): gear = Kt * N = 0.1 Nm/A * 36. The motor
+         constants (gear, current limit, rotor armature) are set from sim/exo.py's constants when
+         the device is fitted to a subject; the values here match them. -->
     <motor name="motor" joint="motor" gear="3.6" ctrlrange="-12 12"/>
     <!-- Ideal hip torque source between back frame and thigh links (Nm, extension +); unused
          (zero) unless the SEA is ablated -->
