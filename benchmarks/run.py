@@ -6,7 +6,7 @@ import json
 import platform
 from pathlib import Path
 
-from benchmarks import bench_physics
+from benchmarks import bench_physics, bench_static_opt
 
 
 def main(*, out: Path | None = None) -> int:
@@ -25,6 +25,12 @@ def main(*, out: Path | None = None) -> int:
     print(
         f"  full scene: {f['realtime_factor']:.1f}x real time, "
         f"{f['ratio_to_cmu']:.2f}x the CMU humanoid's step rate"
+    )
+    so = bench_static_opt.run()
+    results["static_optimisation"] = so
+    print(
+        f"static optimisation ({so['joints']} joints, {so['muscles']} muscles): "
+        f"{so['frames_per_s']:.0f} frames/s, {so['converged_fraction']:.1%} converged"
     )
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
