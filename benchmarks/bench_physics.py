@@ -35,25 +35,18 @@ def run(*, seconds: float = 2.0) -> dict:
     from sim.anthropometry import Subject
     from sim.scene import SceneConfig, build_model
 
-    scene, _ = build_model(Subject(1.76, 72.0), SceneConfig())
-    no_exo, _ = build_model(Subject(1.76, 72.0), SceneConfig(exo=False))
-    cmu = cmu_humanoid()
+    models = {
+        "scene_full": build_model(Subject(1.76, 72.0), SceneConfig())[0],
+        "scene_no_exo": build_model(Subject(1.76, 72.0), SceneConfig(exo=False))[0],
+        "dm_control_cmu_humanoid": cmu_humanoid(),
+    }
     out = {
-        "scene_full": {
-            "nv": scene.nv,
-            "timestep_s": scene.opt.timestep,
-            "mj_step_per_s": steps_per_second(scene, seconds=seconds),
-        },
-        "scene_no_exo": {
-            "nv": no_exo.nv,
-            "timestep_s": no_exo.opt.timestep,
-            "mj_step_per_s": steps_per_second(no_exo, seconds=seconds),
-        },
-        "dm_control_cmu_humanoid": {
-            "nv": cmu.nv,
-            "timestep_s": cmu.opt.timestep,
-            "mj_step_per_s": steps_per_second(cmu, seconds=seconds),
-        },
+        name: {
+            "nv": model.nv,
+            "timestep_s": model.opt.timestep,
+            "mj_step_per_s": steps_per_second(model, seconds=seconds),
+        }
+        for name, model in models.items()
     }
     full = out["scene_full"]
     full["realtime_factor"] = full["mj_step_per_s"] * full["timestep_s"]

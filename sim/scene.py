@@ -161,9 +161,9 @@ def build_spec(subject: Subject, config: SceneConfig | None = None) -> mujoco.Mj
         fovy=45,
     )
 
-    boxes = default_boxes() if config.boxes is None else config.boxes
+    catalogue = load_catalogue()
+    boxes = default_boxes(catalogue) if config.boxes is None else config.boxes
     if boxes:
-        catalogue = load_catalogue()
         for placement in boxes:
             add_box(spec, placement=placement, catalogue=catalogue)
     if config.table:
