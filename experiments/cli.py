@@ -63,12 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from sim.anthropometry import SubjectError
+    from sim.errors import ExoliftError
     from sim.boxes import CatalogueError, UnknownBoxTypeError, UnknownLayoutError
     from sim.paths import MissingAssetError
 
     try:
         return args.func(args)
     except (
+        ExoliftError,
         SubjectError,
         MissingAssetError,
         UnknownBoxTypeError,
