@@ -9,8 +9,11 @@ import numpy as np
 from experiments.static_opt import solve
 
 
-def run(*, frames: int = 5000, seed: int = 0) -> dict:
-    """Random lifting-like problems: moments the muscles can mostly produce."""
+def run(*, frames: int = 5000, seed: int = 0, method: str = "newton") -> dict:
+    """Random lifting-like problems: moments the muscles can mostly produce.
+
+    ``method="active_set"`` times the original (reference) solver on the same problem.
+    """
     rng = np.random.default_rng(seed)
     joints, muscles = 17, 34
     sign = rng.choice([-1.0, 1.0], (1, joints, muscles))
@@ -18,9 +21,10 @@ def run(*, frames: int = 5000, seed: int = 0) -> dict:
     A = np.abs(rng.normal(0, 60.0, (frames, joints, muscles))) * sign * sparse
     M = np.einsum("kji,ki->kj", A, rng.uniform(0, 0.6, (frames, muscles)))
     t0 = time.perf_counter()
-    res = solve(A, M, reserve_scale_nm=1.0)
+    res = solve(A, M, reserve_scale_nm=1.0, method=method)
     dt = time.perf_counter() - t0
     return {
+        "method": method,
         "frames": frames,
         "joints": joints,
         "muscles": muscles,
