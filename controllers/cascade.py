@@ -1,0 +1,409 @@
+"""The whole cascade: IMU -> estimator -> mid-level law -> payload gain -> safety -> SEA loop.
+
+:class:`ExoController` is called once per physics step, with MuJoCo's sensors either as a dict
+(:meth:`ExoController.step`) or straight from ``mjData`` (:meth:`ExoController.step_mujoco`,
+which also writes ``data.ctrl``). Loops run at the :class:`~controllers.rates.Rates` they are
+given, counted in physics ticks from :meth:`reset`:
+
+* every ``physics/imu`` ticks: an IMU sample and the trunk estimator update;
+* every ``physics/mid`` ticks: ``tau_cmd`` (the law), ``k_pyl`` (the policy) and ``tau_adj``;
+* every ``physics/sea`` ticks: the watchdog, the torque / torque-rate limits, the SEA loop, one
+  log row; the motor current is held in between.
+
+Sensor dict keys (the MuJoCo sensor names without the ``exo/`` prefix): ``imu_gyro`` (3),
+``imu_accel`` (3), ``sea_deflection``, ``motor_velocity``; optional ``imu_stamp_s`` and
+``sea_stamp_s``: when the values were sampled (for the staleness check; default: now).
+
+Ablations (the ``--ablate`` names): ``dob`` (PID only), ``velocity_term`` (``k_theta*theta``
+only), ``payload_gain`` (``k_pyl = 1``), ``sea`` (ideal torque source: the output is the hip
+torque, both hips together, for ``exo/ideal_hip_l/r``, half each; motor current 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+
+from controllers.estimation import COMPLEMENTARY_ALPHA, DERIVATIVE_TAU_S, TrunkEstimator
+from controllers.imu import ImuConfig, ImuModel
+from controllers.law import AdaptivePolicy, LawParams, PayloadGains, StaticPolicy, assistance_torque
+from controllers.rates import Rates
+from controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
+from controllers.sea import LIMIT_NAMES, MotorParams, SeaController, SeaGains, SeaParams
+from sim.errors import ExoliftError
+
+ABLATIONS = ("dob", "velocity_term", "payload_gain", "sea")
+#: Columns of :meth:`ExoController.log_arrays` (the contract's controller columns, then extras).
+LOG_COLUMNS = (
+    "time_s",
+    "theta_est_rad",
+    "dtheta_est_rad_s",
+    "ddtheta_est_rad_s2",
+    "tau_cmd_nm",
+    "k_pyl",
+    "tau_adj_nm",
+    "tau_spring_nm",
+    "motor_current_a",
+    "dob_estimate_nm",
+    "tau_ref_nm",
+    "assist_scale",
+)
+_LIMIT_BITS = tuple(LIMIT_NAMES.items())
+#: Plausibility ranges of the sensors (beyond them a reading counts as a fault, "out_of_range"):
+#: gyro +-2000 deg/s and accelerometer +-16 g (the IMU's full scale), spring deflection
+#: +-0.5 rad (150 Nm, five times the nominal torque), motor output speed +-30 rad/s.
+GYRO_RANGE_RAD_S = 34.9
+ACCEL_RANGE_M_S2 = 157.0
+DEFLECTION_RANGE_RAD = 0.5
+SPEED_RANGE_RAD_S = 30.0
+
+
+class ExoController:
+    """The exoskeleton's controller cascade.
+
+    Args:
+        params: mid-level law gains.
+        physics_dt: MuJoCo timestep (s); ``step`` must be called once per physics step.
+        rates: loop rates; default :class:`Rates` at ``1/physics_dt`` (validated).
+        ablations: any of :data:`ABLATIONS`.
+        imu_config: IMU noise (default :class:`ImuConfig`; :meth:`ImuConfig.ideal` for none).
+        seed: int (``reset`` replays the same noise) or a numpy Generator.
+        payload_gains: ``k_pyl`` light / medium / heavy (default all 1; see
+            :func:`controllers.law.calibrate_payload_gains`).
+        policy: ``"adaptive"`` (level of the class reported, ``-1`` -> ``fallback_level``),
+            ``"static"`` (``static_level`` always), or a policy object with ``gain(k)``.
+        sea_gains, sea_params, motor, limits: low-level and safety settings.
+        log: keep one row per SEA tick (:meth:`log_arrays`).
+    """
+
+    def __init__(
+        self,
+        params: LawParams | None = None,
+        *,
+        physics_dt: float,
+        rates: Rates | None = None,
+        ablations: Iterable[str] = (),
+        imu_config: ImuConfig | None = None,
+        seed: int | np.random.Generator = 0,
+        payload_gains: PayloadGains | None = None,
+        policy="adaptive",
+        static_level: str = "light",
+        fallback_level: str = "light",
+        sea_gains: SeaGains | None = None,
+        sea_params: SeaParams | None = None,
+        motor: MotorParams | None = None,
+        limits: SafetyLimits | None = None,
+        log: bool = True,
+    ) -> None:
+        self.params = params or LawParams()
+        if rates is None:
+            rates = Rates.for_timestep(physics_dt)
+        self.rates = rates.validate(physics_dt)
+        self.physics_dt = float(physics_dt)
+        abl = tuple(dict.fromkeys(ablations))
+        bad = [a for a in abl if a not in ABLATIONS]
+        if bad:
+            raise ExoliftError(f"unknown ablation {bad[0]!r}; choose from {', '.join(ABLATIONS)}")
+        self.ablations = abl
+        self.imu_config = imu_config or ImuConfig()
+        self.seed = seed
+        self.payload_gains = payload_gains or PayloadGains()
+        if policy == "adaptive":
+            policy = AdaptivePolicy(self.payload_gains, fallback_level)
+        elif policy == "static":
+            policy = StaticPolicy(self.payload_gains, static_level)
+        elif not hasattr(policy, "gain"):
+            raise ExoliftError(
+                f"policy {policy!r} must be 'adaptive', 'static' or an object with gain(k)"
+            )
+        self.policy = policy
+        self.limits = limits or SafetyLimits()
+        self.keep_log = bool(log)
+
+        self._imu_every = self.rates.every("imu_hz")
+        self._mid_every = self.rates.every("mid_hz")
+        self._sea_every = self.rates.every("sea_hz")
+        imu_dt = 1.0 / self.rates.imu_hz
+        self._fault_log = FaultLog()
+        self.sea = SeaController(
+            dt_s=1.0 / self.rates.sea_hz,
+            sea=sea_params,
+            gains=sea_gains,
+            motor=motor,
+            dob="dob" not in abl,
+        )
+        self.estimator = TrunkEstimator(imu_dt, alpha=COMPLEMENTARY_ALPHA, tau_s=DERIVATIVE_TAU_S)
+        self.watchdog = Watchdog(self.limits, self._fault_log)
+        self.limiter = TorqueLimiter(self.limits, self._fault_log, 1.0 / self.rates.sea_hz)
+        self._velocity_term = "velocity_term" not in abl
+        self._fixed_gain = "payload_gain" in abl
+        self._ideal = "sea" in abl
+        self._k_spring = self.sea.sea.stiffness_nm_rad
+        self._bound = None
+        self.reset()
+
+    # -- state -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        rng = (
+            self.seed
+            if isinstance(self.seed, np.random.Generator)
+            else np.random.default_rng(self.seed)
+        )
+        self.imu = ImuModel(self.imu_config, rate_hz=self.rates.imu_hz, rng=rng)
+        self.estimator.reset()
+        self.sea.reset()
+        self.watchdog.reset()
+        self.limiter.reset()
+        self._fault_log.reset()
+        self._tick = 0
+        self.payload_class = -1
+        self.theta = self.thd = self.thdd = 0.0
+        self.tau_cmd = self.tau_adj = self.tau_ref = 0.0
+        self.k_pyl = 1.0 if self._fixed_gain else self.policy.gain(-1)
+        self.tau_spring = 0.0
+        self.output = 0.0  # motor current (A), or the ideal hip torque (Nm) with the sea ablation
+        self.motor_current = 0.0
+        self.dob_estimate = 0.0
+        self.scale = 1.0
+        self._prev_flags = 0
+        self._imu_bad = None
+        self._rows: list[tuple] = []
+
+    @property
+    def faults(self) -> list[dict]:
+        """Limit hits and fallbacks, one episode each (see controllers/safety.py)."""
+        return self._fault_log.faults
+
+    @property
+    def output_kind(self) -> str:
+        return "ideal_hip_torque_nm" if self._ideal else "motor_current_a"
+
+    def set_payload_class(self, k: int) -> None:
+        """The payload class the perception reports: 0 light, 1 medium, 2 heavy, -1 none."""
+        if k not in (-1, 0, 1, 2):
+            raise ExoliftError(
+                f"payload class {k!r} must be -1 (none), 0 light, 1 medium or 2 heavy"
+            )
+        self.payload_class = int(k)
+
+    # -- the loop ----------------------------------------------------------------------------
+    def step(self, t_s: float, sensors: Mapping) -> float:
+        """One physics step -> motor current (A) (``sea`` ablation: the hip torque, Nm)."""
+        get = sensors.get
+        return self._step(
+            t_s,
+            get("imu_gyro"),
+            get("imu_accel"),
+            get("sea_deflection"),
+            get("motor_velocity"),
+            get("imu_stamp_s"),
+            get("sea_stamp_s"),
+        )
+
+    def _imu_problem(self, t, gyro, accel, stamp):
+        if gyro is None or accel is None:
+            return "missing"
+        if len(gyro) < 3 or len(accel) < 3:
+            return "missing"
+        try:
+            for v in (gyro[0], gyro[1], gyro[2]):
+                if not math.isfinite(v):
+                    return "non_finite"
+                if abs(v) > GYRO_RANGE_RAD_S:
+                    return "out_of_range"
+            for v in (accel[0], accel[1], accel[2]):
+                if not math.isfinite(v):
+                    return "non_finite"
+                if abs(v) > ACCEL_RANGE_M_S2:
+                    return "out_of_range"
+        except TypeError:
+            return "non_finite"
+        if stamp is not None and not (t - stamp <= self.limits.stale_timeout_s):
+            return "stale"
+        return None
+
+    def _step(self, t, gyro, accel, defl, vel, imu_stamp=None, sea_stamp=None) -> float:
+        tick = self._tick
+        self._tick = tick + 1
+        imu_tick = tick % self._imu_every == 0
+        sea_tick = tick % self._sea_every == 0
+        if not (imu_tick or sea_tick or tick % self._mid_every == 0):
+            return self.output
+        if imu_tick:
+            self._imu_bad = self._imu_problem(t, gyro, accel, imu_stamp)
+            if self._imu_bad is None:
+                g, a = self.imu.sample(gyro, accel)
+                self.theta, self.thd, self.thdd = self.estimator.update(g, a)
+        problems = None if self._imu_bad is None else {"imu": self._imu_bad}
+        if tick % self._mid_every == 0:
+            p = self.params
+            self.tau_cmd = assistance_torque(
+                self.theta, self.thd, self.thdd, p, velocity_term=self._velocity_term
+            )
+            self.k_pyl = 1.0 if self._fixed_gain else self.policy.gain(self.payload_class)
+            self.tau_adj = self.tau_cmd * self.k_pyl
+        if not sea_tick:
+            return self.output
+
+        # SEA tick: watchdog, limits, low level
+        sea_bad = None
+        if defl is None or vel is None:
+            sea_bad = "missing"
+        else:
+            try:
+                defl = float(defl[0]) if hasattr(defl, "__len__") else float(defl)
+                vel = float(vel[0]) if hasattr(vel, "__len__") else float(vel)
+            except (TypeError, ValueError, IndexError):
+                defl = vel = float("nan")
+            if not (math.isfinite(defl) and math.isfinite(vel)):
+                sea_bad = "non_finite"
+            elif abs(defl) > DEFLECTION_RANGE_RAD or abs(vel) > SPEED_RANGE_RAD_S:
+                sea_bad = "out_of_range"
+            elif sea_stamp is not None and not (t - sea_stamp <= self.limits.stale_timeout_s):
+                sea_bad = "stale"
+        if sea_bad is not None:
+            problems = problems or {}
+            problems["sea"] = sea_bad
+        if problems is not None or self.scale < 1.0 or self.watchdog._bad:
+            self.scale = self.watchdog.update(t, problems or {})
+        else:
+            self.watchdog._t_last = t
+        ref = self.limiter(t, self.scale * self.tau_adj)
+        self.tau_ref = ref
+        if self._ideal:
+            self.tau_spring = ref
+            self.motor_current = 0.0
+            self.dob_estimate = 0.0
+            self.output = ref
+        else:
+            sea = self.sea
+            if sea_bad is None:
+                tau_s = self._k_spring * defl
+                i = sea.step(ref, tau_s, vel)
+                self.tau_spring = tau_s
+            else:
+                i = sea.open_loop(ref, 0.0 if vel is None or not math.isfinite(vel) else vel)
+                self.tau_spring = float("nan")
+            flags = sea.flags
+            if flags or self._prev_flags:
+                for bit, name in _LIMIT_BITS:
+                    self._fault_log.update(t, "limit", name, bool(flags & bit), i)
+                self._prev_flags = flags
+            self.motor_current = i
+            self.dob_estimate = sea.w_hat
+            self.output = i
+        if self.keep_log:
+            self._rows.append(
+                (
+                    t,
+                    self.theta,
+                    self.thd,
+                    self.thdd,
+                    self.tau_cmd,
+                    self.k_pyl,
+                    self.tau_adj,
+                    self.tau_spring,
+                    self.motor_current,
+                    self.dob_estimate,
+                    ref,
+                    self.scale,
+                )
+            )
+        return self.output
+
+    # -- MuJoCo ------------------------------------------------------------------------------
+    def bind(self, model, *, prefix: str | None = None) -> None:
+        """Resolve sensor and actuator addresses in ``model`` (prefix ``exo/`` or none, guessed)."""
+        if prefix is None:
+            prefix = "exo/" if _has(model, "sensor", "exo/imu_gyro") else ""
+
+        def sadr(name):
+            return int(model.sensor_adr[model.sensor(prefix + name).id])
+
+        self._bound = (
+            model,
+            sadr("imu_gyro"),
+            sadr("imu_accel"),
+            sadr("sea_deflection"),
+            sadr("motor_velocity"),
+            model.actuator(prefix + "motor").id,
+            model.actuator(prefix + "ideal_hip_l").id,
+            model.actuator(prefix + "ideal_hip_r").id,
+        )
+
+    def step_mujoco(self, model, data) -> float:
+        """One physics step from ``data.sensordata``; writes ``data.ctrl`` of ``exo/motor`` (or
+        ``exo/ideal_hip_l/r`` with the ``sea`` ablation). Call before ``mj_step``."""
+        if self._bound is None or self._bound[0] is not model:
+            self.bind(model)
+        _, g, a, dfl, v, am, al, ar = self._bound
+        sd = data.sensordata
+        tick = self._tick
+        if tick % self._imu_every == 0:
+            gyro = sd[g : g + 3].tolist()
+            accel = sd[a : a + 3].tolist()
+        else:
+            gyro = accel = _ZERO3
+        out = self._step(data.time, gyro, accel, sd[dfl].item(), sd[v].item())
+        ctrl = data.ctrl
+        if self._ideal:
+            ctrl[al] = ctrl[ar] = 0.5 * out
+            ctrl[am] = 0.0
+        else:
+            ctrl[am] = out
+        return out
+
+    # -- records -----------------------------------------------------------------------------
+    def log_arrays(self) -> dict[str, np.ndarray]:
+        """The per-tick log as columns (:data:`LOG_COLUMNS`)."""
+        arr = np.asarray(self._rows, dtype=float).reshape(-1, len(LOG_COLUMNS))
+        return {name: arr[:, k].copy() for k, name in enumerate(LOG_COLUMNS)}
+
+    def parameters(self) -> dict:
+        """The parameters in force, for ``summary.json``'s ``controller``."""
+        pol = (
+            self.policy.as_dict()
+            if hasattr(self.policy, "as_dict")
+            else {"kind": type(self.policy).__name__}
+        )
+        g = self.sea.gains
+        return {
+            **self.params.as_dict(),
+            "k_pyl": self.payload_gains.as_dict(),
+            "payload_policy": pol,
+            "pid": {
+                "kp": g.kp,
+                "ki_1_s": g.ki,
+                "kd_s": g.kd,
+                "d_cutoff_hz": g.d_cutoff_hz,
+                "d_setpoint_weight": g.d_setpoint_weight,
+                "feedforward": g.feedforward,
+            },
+            "dob": {
+                "enabled": self.sea.dob,
+                "q_cutoff_hz": g.dob_cutoff_hz,
+                "q_zeta": g.dob_zeta,
+                "nominal": self.sea.sea.as_dict(),
+            },
+            "motor": self.sea.motor.p.as_dict(),
+            "complementary_alpha": COMPLEMENTARY_ALPHA,
+            "derivative_tau_s": DERIVATIVE_TAU_S,
+            "rates_hz": self.rates.as_dict(),
+            "imu": self.imu_config.as_dict(),
+            "safety": self.limits.as_dict(),
+            "ablations": list(self.ablations),
+            "output": self.output_kind,
+        }
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+def _has(model, kind: str, name: str) -> bool:
+    try:
+        getattr(model, kind)(name)
+        return True
+    except KeyError:
+        return False

@@ -1,0 +1,133 @@
+"""The SEA torque loop in closed loop against MuJoCo (controllers/testbench.py's bench), and the
+whole cascade on the full scene."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from controllers.cascade import ExoController
+from controllers.imu import ImuConfig
+from controllers.sea import SeaController
+from controllers.testbench import (
+    SeaRig,
+    bandwidth_hz,
+    half_sine,
+    lifting_hip_angle,
+    sea_bench,
+    sine_gain,
+)
+
+DT = 0.001
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return SeaRig(sea_bench())
+
+
+@pytest.fixture(scope="module")
+def rig_friction():
+    # unmodelled by the nominal model: 1.5 Nm Coulomb friction and 0.5 Nm s/rad damping
+    return SeaRig(sea_bench(motor_friction_nm=1.5, motor_damping_nms=0.5))
+
+
+def _step_metrics(out, t0, amp):
+    t, y = out[:, 0], out[:, 2]
+    m = t >= t0
+    tt, yy = t[m] - t0, y[m]
+    rise = tt[np.argmax(yy >= 0.9 * amp)] - tt[np.argmax(yy >= 0.1 * amp)]
+    return rise, (yy.max() - amp) / amp, abs(yy[tt > 0.2].mean() - amp)
+
+
+@pytest.mark.parametrize("dob", [True, False])
+def test_spring_torque_step_response(rig, dob):
+    c = SeaController(dt_s=DT, dob=dob)
+    rig.reset()
+    c.reset()
+    out = rig.run(c, lambda t: 2.0 if t >= 0.05 else 0.0, duration_s=0.4)
+    rise, overshoot, ss = _step_metrics(out, 0.05, 2.0)
+    assert 0.003 <= rise <= 0.012  # s
+    assert overshoot < 0.10
+    assert ss < 0.03  # Nm (the integrator's slow tail, ~1 %)
+    # the PID law by hand at the first tick after the step (state at rest, tau_s = 0)
+    g = c.gains
+    c.reset()
+    i = c.step(2.0, 0.0, 0.0)
+    assert i == pytest.approx((g.feedforward + g.kp) * 2.0 / 3.6, rel=1e-9)
+
+
+def test_closed_loop_bandwidth_and_low_frequency_tracking(rig):
+    c = SeaController(dt_s=DT)
+    g1, ph1 = sine_gain(rig, c, 1.0)
+    assert g1 == pytest.approx(1.0, abs=0.03) and abs(ph1) < math.radians(3)
+    bw, rows = bandwidth_hz(rig, c, f_lo=5.0, f_hi=120.0, n=9)
+    assert 30.0 < bw < 100.0
+    assert max(r[1] for r in rows) < 1.15  # no resonance peak above +1.2 dB
+
+
+def _lift(rig, dob):
+    c = SeaController(dt_s=DT, dob=dob)
+    rig.reset(lifting_hip_angle(0.0))
+    c.reset()
+    out = rig.run(c, half_sine, duration_s=2.0, hip=lifting_hip_angle)
+    assert np.isfinite(out).all() and np.abs(out[:, 3]).max() <= 12.0
+    return float(np.sqrt(np.mean((out[:, 1] - out[:, 2]) ** 2))), c
+
+
+def test_lifting_profile_tracking_with_and_without_dob(rig_friction):
+    rmse_dob, c = _lift(rig_friction, True)
+    rmse_pid, _ = _lift(rig_friction, False)
+    assert rmse_dob < 0.2  # Nm, of a 25 Nm peak
+    assert rmse_dob < 0.85 * rmse_pid
+    # the DOB's estimate saw the friction (1.5 Nm) while the hips moved
+    assert abs(c.w_hat) < 5.0
+
+
+def test_dob_rejects_an_unmodelled_step_disturbance_markedly_better(rig):
+    res = {}
+    for dob in (False, True):
+        c = SeaController(dt_s=DT, dob=dob)
+        rig.reset()
+        c.reset()
+        out = rig.run(
+            c, lambda t: 10.0, duration_s=0.6, disturbance=lambda t: 3.0 if t >= 0.2 else 0.0
+        )
+        m = out[:, 0] >= 0.2
+        e = out[m, 1] - out[m, 2]
+        res[dob] = float(np.sqrt(np.mean(e**2)))
+        if dob:  # the estimate converges to the disturbance (input units, Nm; sign: w = +3)
+            assert out[-1, 4] == pytest.approx(3.0, abs=0.15)
+    assert res[True] < 0.35 * res[False]
+
+
+def test_cascade_drives_the_full_scene(mean_subject):
+    from sim.scene import SceneConfig, build_model
+
+    model, _ = build_model(mean_subject, SceneConfig(boxes=()))
+    data = mujoco.MjData(model)
+    for abl in ((), ("sea",)):
+        mujoco.mj_resetData(model, data)
+        c = ExoController(
+            physics_dt=model.opt.timestep, imu_config=ImuConfig(), ablations=abl, seed=1
+        )
+        for _ in range(300):
+            c.step_mujoco(model, data)
+            mujoco.mj_step(model, data)
+        log = c.log_arrays()
+        assert len(log["time_s"]) == 300 and all(
+            np.isfinite(v).all() for k, v in log.items() if k != "tau_spring_nm"
+        )
+        if abl:
+            assert data.ctrl[model.actuator("exo/ideal_hip_l").id] == pytest.approx(0.5 * c.output)
+            assert data.ctrl[model.actuator("exo/motor").id] == 0.0
+        else:
+            assert data.ctrl[model.actuator("exo/motor").id] == c.motor_current
+            # measured spring torque is K * the MuJoCo deflection sensor
+            assert log["tau_spring_nm"][-1] == pytest.approx(
+                300.0 * data.sensordata[model.sensor_adr[model.sensor("exo/sea_deflection").id]],
+                abs=1.0,
+            )
