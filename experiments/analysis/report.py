@@ -1,0 +1,812 @@
+"""A campaign folder's analysis files, ``report.md`` and ``figures/*.png``.
+
+:func:`analyse_campaign` writes ``optimization.json`` (baseline rows present) and
+``stats.json`` (validation rows present) from the folder's tables; :func:`write_report` reads
+them with ``results.parquet`` and writes the report and its figures. The folder's tables and
+their columns are documented in ``docs/analysis.md`` (:data:`RESULTS_COLUMNS`).
+
+Every number is set beside the paper's; a verdict says whether they agree by a stated rule
+(the paper's value inside the virtual cohort's 95 % confidence interval, or the same
+significance decision). Nothing is tuned to agree.
+
+Figures are drawn with Pillow (:mod:`experiments.analysis._draw`): matplotlib is not
+installed in this environment.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+from experiments.analysis import AnalysisError, optspace, questionnaire, stats
+from experiments.analysis import _draw as dr
+from experiments.io import atomic_dir
+
+#: results.parquet: one row per trial, muscle and payload (baseline: the trial's payload;
+#: validation: the lifting cycles of the box of that payload). Name -> meaning.
+RESULTS_COLUMNS: dict[str, str] = {
+    "trial_id": "str, the trial folder's name under trials/",
+    "subject_id": "str, the virtual subject",
+    "protocol": "str, baseline | validation",
+    "condition": "str, no_exo | low | medium | strong (baseline); no_exo | static | adaptive",
+    "assistance": "float, normalised assistance in [-1, 1] (low -1, strong +1; NaN for no_exo "
+    "and adaptive)",
+    "payload_kg": "float, 5 | 10 | 15",
+    "muscle": "str, esl_l, esl_r, esi_l, esi_r, bf_l, bf_r, rf_l, rf_r (and any others)",
+    "muscle_group": "str, back | leg",
+    "mean": "float, mean processed EMG over the lifting cycles, fraction of MVC",
+    "peak": "float, peak processed EMG, fraction of MVC",
+    "reduction_mean_pct": "float, 100 * (1 - mean / mean of the subject's no_exo trial at the "
+    "same protocol, payload and muscle); 0 for no_exo",
+    "reduction_peak_pct": "float, the same for peak",
+}
+#: Optional trial-level columns (repeated on each of a trial's rows).
+TRIAL_COLUMNS: tuple[str, ...] = (
+    "n_cycles",
+    "l5s1_moment_peak_nm",
+    "exo_hip_torque_peak_nm",
+    "sea_tracking_rmse_nm",
+    *[m for m in questionnaire.MEASURES if m != "emg_reduction_pct"],
+)
+
+#: The paper's headline numbers (FACTS.md).
+PAPER_BASELINE_STRONG_BACK = {5.0: (6.32, 16.92), 10.0: (9.62, 15.00), 15.0: (6.13, 9.14)}
+PAPER_BASELINE_STRONG_LEG_PEAK_5KG = -15.00
+PAPER_VALIDATION_BACK = {  # payload -> condition -> (mean, peak)
+    5.0: {"static": (4.90, 8.35), "adaptive": (11.07, 19.22)},
+    10.0: {"static": (9.13, 9.62), "adaptive": (18.89, 23.05)},
+    15.0: {"static": (12.15, 9.99), "adaptive": (20.68, 19.05)},
+}
+
+CONDITION_ORDER = ("low", "medium", "strong", "static", "adaptive")
+
+
+def validate_results(df: pd.DataFrame) -> None:
+    """Raise :class:`AnalysisError` unless ``df`` has the results.parquet columns and values."""
+    missing = [c for c in RESULTS_COLUMNS if c not in df.columns]
+    if missing:
+        raise AnalysisError(f"results table lacks columns {', '.join(missing)}")
+    if df.empty:
+        raise AnalysisError("results table has no rows")
+    bad = sorted(set(df["protocol"]) - {"baseline", "validation"})
+    if bad:
+        raise AnalysisError(f"results: unknown protocol {bad}")
+    bad = sorted(set(df["condition"]) - {"no_exo", *CONDITION_ORDER})
+    if bad:
+        raise AnalysisError(f"results: unknown condition {bad}")
+    bad = sorted(set(df["muscle_group"]) - {"back", "leg"})
+    if bad:
+        raise AnalysisError(f"results: unknown muscle_group {bad}")
+    for c in ("payload_kg", "mean", "peak", "reduction_mean_pct", "reduction_peak_pct"):
+        if not np.isfinite(df[c].to_numpy(float)).all():
+            raise AnalysisError(f"results: column {c} has NaN or inf")
+
+
+def _read_optional(path: Path) -> pd.DataFrame | None:
+    return pd.read_parquet(path) if path.exists() else None
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _write_text_atomic(path: Path, text: str) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write_parquet_atomic(path: Path, df: pd.DataFrame) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        df.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+# ---------------------------------------------------------------------------- analysis
+
+
+def trial_measures(results: pd.DataFrame) -> pd.DataFrame:
+    """One row per trial and payload with the response model's measures.
+
+    ``emg_reduction_pct`` is the back muscles' mean reduction of that trial and payload.
+    """
+    need = [m for m in questionnaire.MEASURES if m != "emg_reduction_pct"]
+    missing = [c for c in need if c not in results.columns]
+    if missing:
+        raise AnalysisError(
+            f"results table lacks the response model's measures {', '.join(missing)}"
+        )
+    keys = ["subject_id", "trial_id", "protocol", "condition", "payload_kg"]
+    r = results[results["condition"] != "no_exo"]
+    m = r.groupby(keys, as_index=False)[need].first()
+    red = (
+        r[r["muscle_group"] == "back"]
+        .groupby(keys, as_index=False)["reduction_mean_pct"]
+        .mean()
+        .rename(columns={"reduction_mean_pct": "emg_reduction_pct"})
+    )
+    out = m.merge(red, on=keys, how="left")
+    out["emg_reduction_pct"] = out["emg_reduction_pct"].fillna(0.0)
+    a = r.groupby(keys, as_index=False)["assistance"].first()
+    return out.merge(a, on=keys, how="left")
+
+
+def virtual_responses(results: pd.DataFrame, seed: int = 0):
+    """Model questionnaire answers and preferences for every subject of ``results``.
+
+    Returns ``(questionnaire_table, preferences_table)``; both marked ``source = "model"``.
+    Preferences need baseline low and strong trials at 5 and 15 kg; without them the second
+    table is empty.
+    """
+    tm = trial_measures(results)
+    raters = questionnaire.raters_for(sorted(tm["subject_id"].astype(str).unique()), seed)
+    tm["subject_id"] = tm["subject_id"].astype(str)
+    q = questionnaire.rate_trials(tm, raters)
+    q = q.merge(
+        tm[["trial_id", "payload_kg", "assistance", "emg_reduction_pct"]],
+        on=["trial_id", "payload_kg"],
+        how="left",
+    )
+    base = q[(q["protocol"] == "baseline") & q["condition"].isin(["low", "strong"])]
+    prefs = pd.DataFrame(columns=["subject_id", "payload_kg", "preferred", "source"])
+    if len(base):
+        try:
+            prefs = questionnaire.choose_preferences(base, raters)
+        except AnalysisError:
+            pass
+    return q, prefs
+
+
+def analyse_campaign(
+    campaign_dir: str | Path, *, seed: int = 0, virtual: bool = True, restarts: int = 2
+) -> list[Path]:
+    """Write ``optimization.json`` and/or ``stats.json`` from the folder's tables.
+
+    Reads ``results.parquet`` and, where present, ``questionnaire.parquet``,
+    ``preferences.parquet`` and ``decisions.parquet``. With ``virtual=True`` and no
+    questionnaire or preference table, the response model makes them from the trial measures
+    and they are written (``source = "model"``).
+    """
+    d = Path(campaign_dir)
+    res_path = d / "results.parquet"
+    if not res_path.exists():
+        raise AnalysisError(f"{d}: no results.parquet")
+    results = pd.read_parquet(res_path)
+    validate_results(results)
+    q = _read_optional(d / "questionnaire.parquet")
+    prefs = _read_optional(d / "preferences.parquet")
+    written = []
+    if virtual and (q is None or prefs is None):
+        vq, vp = virtual_responses(results, seed)
+        if q is None:
+            q = vq
+            written.append(_write_parquet_atomic(d / "questionnaire.parquet", q))
+        if prefs is None and len(vp):
+            prefs = vp
+            written.append(_write_parquet_atomic(d / "preferences.parquet", prefs))
+    base = results[results["protocol"] == "baseline"]
+    if len(base):
+        if q is None or prefs is None or len(prefs) == 0:
+            raise AnalysisError(
+                "the optimisation space needs questionnaire and preference "
+                "tables (or virtual=True with the trial measures)"
+            )
+        qb = q[q["protocol"] == "baseline"]
+        samples = optspace.samples_from_tables(base, qb, questionnaire.preference_samples(prefs))
+        extra = [m for m in optspace.EMG_METRICS if m in set(samples["metric"])]
+        result = optspace.analyse(samples, restarts=restarts, seed=seed, extra_metrics=extra)
+        out = result.to_dict()
+        out["sources"] = {
+            "emg": "simulation (EMG proxy)",
+            "discomfort": _source(q),
+            "preference": _source(prefs),
+        }
+        written.append(optspace.write_json_atomic(d / "optimization.json", out))
+    val = results[results["protocol"] == "validation"]
+    if len(val):
+        dec = _read_optional(d / "decisions.parquet")
+        qv = q[q["protocol"] == "validation"] if q is not None else None
+        st = stats.validation_stats(val, dec, qv)
+        st["sources"] = {"emg": "simulation (EMG proxy)", "discomfort": _source(qv)}
+        written.append(stats.write_stats_json(d / "stats.json", st))
+    return written
+
+
+def _source(df: pd.DataFrame | None) -> str:
+    if df is None or "source" not in df.columns or df.empty:
+        return "unknown"
+    return ", ".join(sorted(set(df["source"].astype(str))))
+
+
+# ---------------------------------------------------------------------------- the report
+
+
+def _ci(values: np.ndarray) -> tuple[float, float, float, int]:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    n = len(v)
+    if n == 0:
+        return float("nan"), float("nan"), float("nan"), 0
+    m = float(v.mean())
+    if n < 2:
+        return m, float("nan"), float("nan"), n
+    h = float(sps.t.ppf(0.975, n - 1) * v.std(ddof=1) / math.sqrt(n))
+    return m, m - h, m + h, n
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """Wilson 95 % interval of a proportion."""
+    if n == 0:
+        return float("nan"), float("nan")
+    z = 1.959963984540054
+    p = k / n
+    den = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / den
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return c - h, c + h
+
+
+def _verdict_ci(paper: float, lo: float, hi: float) -> str:
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "no CI"
+    return (
+        "agrees (paper inside 95 % CI)"
+        if lo <= paper <= hi
+        else "**disagrees** (paper outside 95 % CI)"
+    )
+
+
+def _f(v, nd=2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.{nd}f}"
+
+
+def _per_subject(
+    results: pd.DataFrame, protocol: str, condition: str, kg: float, group: str, stat: str
+) -> np.ndarray:
+    r = results[
+        (results["protocol"] == protocol)
+        & (results["condition"] == condition)
+        & np.isclose(results["payload_kg"].astype(float), kg)
+        & (results["muscle_group"] == group)
+    ]
+    return r.groupby("subject_id")[f"reduction_{stat}_pct"].mean().to_numpy(float)
+
+
+def headline_rows(results: pd.DataFrame, opt: dict | None, st: dict | None) -> list[dict]:
+    """The comparison table: quantity, virtual, 95 % CI, paper, verdict."""
+    rows = []
+
+    def ci_row(name, vals, paper):
+        m, lo, hi, n = _ci(vals)
+        if n == 0:
+            return
+        rows.append(
+            {
+                "quantity": name,
+                "virtual": _f(m),
+                "ci": f"[{_f(lo)}, {_f(hi)}]",
+                "n": n,
+                "paper": _f(paper),
+                "verdict": _verdict_ci(paper, lo, hi),
+            }
+        )
+
+    for kg, (pm, pp) in PAPER_BASELINE_STRONG_BACK.items():
+        for stat, pv in (("mean", pm), ("peak", pp)):
+            ci_row(
+                f"baseline strong, back {stat} reduction %, {kg:g} kg",
+                _per_subject(results, "baseline", "strong", kg, "back", stat),
+                pv,
+            )
+    ci_row(
+        "baseline strong, leg peak reduction %, 5 kg",
+        _per_subject(results, "baseline", "strong", 5.0, "leg", "peak"),
+        PAPER_BASELINE_STRONG_LEG_PEAK_5KG,
+    )
+    for kg, conds in PAPER_VALIDATION_BACK.items():
+        for cond, (pm, pp) in conds.items():
+            for stat, pv in (("mean", pm), ("peak", pp)):
+                ci_row(
+                    f"validation {cond}, back {stat} reduction %, {kg:g} kg",
+                    _per_subject(results, "validation", cond, kg, "back", stat),
+                    pv,
+                )
+    if st and "lmm_emg" in st and "effect" in st["lmm_emg"]:
+        e = st["lmm_emg"]["effect"]
+        rows.append(
+            {
+                "quantity": "LMM adaptive - static, back EMG mean reduction (pp)",
+                "virtual": _f(e["coef"]),
+                "ci": f"[{_f(e['ci_low'])}, {_f(e['ci_high'])}]",
+                "n": st["lmm_emg"]["n_obs"],
+                "paper": "8.15",
+                "verdict": _verdict_ci(8.15, e["ci_low"], e["ci_high"]),
+            }
+        )
+        sig = e["p"] < 0.05
+        rows.append(
+            {
+                "quantity": "LMM adaptive effect p",
+                "virtual": f"{e['p']:.2g}",
+                "ci": "",
+                "n": st["lmm_emg"]["n_obs"],
+                "paper": "< 0.001",
+                "verdict": "agrees (significant in both)"
+                if sig
+                else "**disagrees** (not significant here)",
+            }
+        )
+        rows.append(
+            {
+                "quantity": "LMM Cohen's d (coef / total SD)",
+                "virtual": _f(e["cohen_d"], 3),
+                "ci": "",
+                "n": st["lmm_emg"]["n_obs"],
+                "paper": "0.405",
+                "verdict": f"differs by {_f(e['cohen_d'] - 0.405, 3)} (no CI)",
+            }
+        )
+    if st and "lmm_discomfort" in st and "effect" in st["lmm_discomfort"]:
+        e = st["lmm_discomfort"]["effect"]
+        rows.append(
+            {
+                "quantity": "LMM discomfort adaptive effect p",
+                "virtual": f"{e['p']:.2g}",
+                "ci": "",
+                "n": st["lmm_discomfort"]["n_obs"],
+                "paper": "0.454",
+                "verdict": "agrees (not significant in both)"
+                if e["p"] >= 0.05
+                else "**disagrees** (significant here)",
+            }
+        )
+    if opt and opt.get("exponential_fit"):
+        fit = opt["exponential_fit"]
+        for k, nd in (("a", 3), ("b", 3), ("c", 3), ("rmse", 3), ("r2", 3)):
+            rows.append(
+                {
+                    "quantity": f"exponential fit {k}",
+                    "virtual": _f(fit[k], nd),
+                    "ci": "",
+                    "n": fit["n_points"],
+                    "paper": _f(optspace.PAPER[k], 3),
+                    "verdict": f"differs by {_f(fit[k] - optspace.PAPER[k], 3)} (no CI)",
+                }
+            )
+    if opt and opt.get("medium_assistance_pct") is not None:
+        v = opt["medium_assistance_pct"]
+        rows.append(
+            {
+                "quantity": "implied medium assistance, % of [low, strong]",
+                "virtual": _f(v, 1),
+                "ci": "",
+                "n": "",
+                "paper": "73 (73.2 from a, b, c)",
+                "verdict": f"differs by {_f(v - 73.2, 1)} pp (no CI)",
+            }
+        )
+    if st and "pipeline" in st:
+        p = st["pipeline"]
+        n = p["n_decisions"]
+        k = int(round(p["accuracy"] * n))
+        lo, hi = wilson(k, n)
+        rows.append(
+            {
+                "quantity": "pipeline accuracy %",
+                "virtual": _f(100 * p["accuracy"]),
+                "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
+                "n": n,
+                "paper": "82.41",
+                "verdict": _verdict_ci(0.8241, lo, hi),
+            }
+        )
+        cm = np.asarray(p["confusion_matrix"]["counts"])
+        for j, c in enumerate(p["confusion_matrix"]["rows_true"]):
+            npred = int(cm[:, j].sum())
+            prec = p["precision"].get(c)
+            if prec is None:
+                continue
+            lo, hi = wilson(int(round(prec * npred)), npred)
+            pv = stats.PAPER_STATS["precision_pct"][c]
+            rows.append(
+                {
+                    "quantity": f"pipeline precision % ({c})",
+                    "virtual": _f(100 * prec),
+                    "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
+                    "n": npred,
+                    "paper": _f(pv),
+                    "verdict": _verdict_ci(pv / 100, lo, hi),
+                }
+            )
+    return rows
+
+
+def _md_table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
+    out = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(str(r.get(k, "")) for k, _ in cols) + " |")
+    return "\n".join(out)
+
+
+def _reduction_table(results: pd.DataFrame, protocol: str) -> str:
+    r = results[results["protocol"] == protocol]
+    rows = []
+    for grp in ("back", "leg"):
+        if not (r["muscle_group"] == grp).any():
+            continue
+        s = stats.reduction_summary(r, grp)
+        s["order"] = s["condition"].map({c: i for i, c in enumerate(CONDITION_ORDER)})
+        for rec in s.sort_values(["order", "payload_kg"]).to_dict("records"):
+            rows.append(
+                {
+                    "group": grp,
+                    "condition": rec["condition"],
+                    "payload": f"{rec['payload_kg']:g} kg",
+                    "mean": f"{rec['reduction_mean_pct']:.2f} ± {rec['se_mean_pct']:.2f}",
+                    "peak": f"{rec['reduction_peak_pct']:.2f} ± {rec['se_peak_pct']:.2f}",
+                    "n": rec["n_subjects"],
+                }
+            )
+    return _md_table(
+        rows,
+        [
+            ("group", "muscles"),
+            ("condition", "condition"),
+            ("payload", "payload"),
+            ("mean", "mean reduction % (± SE)"),
+            ("peak", "peak reduction % (± SE)"),
+            ("n", "subjects"),
+        ],
+    )
+
+
+def write_report(campaign_dir: str | Path) -> list[Path]:
+    """``report.md`` and ``figures/*.png`` of a campaign folder; returns the paths written.
+
+    Needs ``results.parquet``; uses ``optimization.json`` and ``stats.json`` where present
+    (see :func:`analyse_campaign`). The figures folder is replaced as a whole, the report via a
+    temporary file and a rename.
+    """
+    d = Path(campaign_dir)
+    res_path = d / "results.parquet"
+    if not res_path.exists():
+        raise AnalysisError(f"{d}: no results.parquet (run the campaign first)")
+    results = pd.read_parquet(res_path)
+    validate_results(results)
+    opt = _read_json(d / "optimization.json")
+    st = _read_json(d / "stats.json")
+
+    figs: list[str] = []
+    with atomic_dir(d / "figures") as tmp:
+        if opt and opt.get("grid"):
+            figs.append(fig_surfaces(opt, tmp / "optimization_surfaces.png").name)
+            figs.append(fig_gradient(opt, tmp / "gradient_fit.png").name)
+        if st and "pipeline" in st:
+            figs.append(fig_confusion(st["pipeline"], tmp / "confusion_matrix.png").name)
+        for proto in ("baseline", "validation"):
+            if (results["protocol"] == proto).any():
+                for stat in ("mean", "peak"):
+                    p = fig_boxplots(results, proto, stat, tmp / f"emg_{proto}_{stat}.png")
+                    if p is not None:
+                        figs.append(p.name)
+    md = render_markdown(d, results, opt, st, figs)
+    report = _write_text_atomic(d / "report.md", md)
+    return [report, *[d / "figures" / f for f in figs]]
+
+
+def render_markdown(
+    d: Path, results: pd.DataFrame, opt: dict | None, st: dict | None, figs: list[str]
+) -> str:
+    n_subj = results["subject_id"].nunique()
+    protos = sorted(set(results["protocol"]))
+    src = []
+    if opt:
+        src.append(f"optimisation discomfort/preference: {opt.get('sources', {})}")
+    if st:
+        src.append(f"validation discomfort: {st.get('sources', {}).get('discomfort', 'n/a')}")
+    lines = [
+        f"# Campaign report: {d.name}",
+        "",
+        f"{n_subj} virtual subjects; protocols: {', '.join(protos)}.",
+        "",
+        "These are **simulated** subjects. EMG is the simulation's EMG proxy (static "
+        "optimisation of muscle activations, processed like surface EMG). Where the sources say "
+        "`model`, questionnaire answers and preferences come from the virtual response model "
+        "(`experiments/analysis/questionnaire.py`), not from people. " + "; ".join(src),
+        "",
+        "## Headline numbers beside the paper",
+        "",
+        "Rule: a mean agrees when the paper's value lies inside the virtual cohort's 95 % CI "
+        "(t interval over subjects; Wilson for proportions); a test agrees when both reach the "
+        "same decision at p < 0.05. Nothing here was tuned to agree.",
+        "",
+        _md_table(
+            headline_rows(results, opt, st),
+            [
+                ("quantity", "quantity"),
+                ("virtual", "virtual"),
+                ("ci", "95 % CI"),
+                ("n", "n"),
+                ("paper", "paper"),
+                ("verdict", "verdict"),
+            ],
+        ),
+        "",
+    ]
+    for proto in protos:
+        lines += [
+            f"## EMG reduction vs no exoskeleton: {proto}",
+            "",
+            "Per subject the group's muscles are averaged, then the subjects.",
+            "",
+            _reduction_table(results, proto),
+            "",
+        ]
+    if opt:
+        lines += [
+            "## Optimisation space",
+            "",
+            f"J_EMG in J_tot: `{opt.get('emg_metric')}`. "
+            f"{opt.get('total', {}).get('normalisation', '')}. "
+            "Optima from dJ_tot/dA = 0 per payload slice; `boundary` where J_tot has no "
+            "interior zero on [-1, 1] (not used in the fit).",
+            "",
+        ]
+        optrows = [
+            {
+                "p": f"{r['payload_kg']:.2f}",
+                "a": f"{r['assistance_opt']:.3f}",
+                "pct": f"{r['assistance_pct']:.1f}",
+                "kind": r["kind"],
+            }
+            for r in opt.get("optimal_assistance", [])
+            if abs(r["payload_kg"] - round(r["payload_kg"])) < 1e-6
+        ]
+        lines += [
+            "Every whole kilogram shown; all slices are in `optimization.json`.",
+            "",
+            _md_table(
+                optrows,
+                [
+                    ("p", "payload kg"),
+                    ("a", "A_opt"),
+                    ("pct", "% of [low, strong]"),
+                    ("kind", "kind"),
+                ],
+            ),
+            "",
+        ]
+        if opt.get("fit_error"):
+            lines += [f"Exponential fit: not made ({opt['fit_error']}).", ""]
+    if st:
+        lines += ["## Validation statistics", ""]
+        for key, title in (
+            ("lmm_emg", "Back EMG mean reduction"),
+            ("lmm_discomfort", "Discomfort (0-1)"),
+        ):
+            if key not in st:
+                continue
+            m = st[key]
+            lines += [
+                f"### Mixed model: {title}",
+                "",
+                f"`{m['formula']}`, random intercept per "
+                f"subject, REML; {m['n_obs']} observations, {m['n_groups']} subjects; "
+                f"var(subject) = {m['var_subject']:.2f}, var(residual) = "
+                f"{m['var_residual']:.2f}; converged: {m['converged']}; Shapiro-Wilk of "
+                f"residuals W = {_f(m['shapiro_residuals']['W'], 4)}, p = "
+                f"{_f(m['shapiro_residuals']['p'], 4)}.",
+                "",
+            ]
+            fe = [
+                {
+                    "t": k,
+                    "c": _f(v["coef"], 3),
+                    "ci": f"[{_f(v['ci_low'])}, {_f(v['ci_high'])}]",
+                    "p": f"{v['p']:.3g}",
+                }
+                for k, v in m["fixed_effects"].items()
+            ]
+            lines += [
+                _md_table(fe, [("t", "term"), ("c", "coef"), ("ci", "95 % CI"), ("p", "p")]),
+                "",
+            ]
+        if "posthoc_emg" in st:
+            ph = [
+                {
+                    "m": r["muscle"],
+                    "p": f"{r['payload_kg']:g} kg",
+                    "n": r["n_pairs"],
+                    "d": _f(r["mean_diff"]),
+                    "pv": f"{r['p']:.3g}",
+                    "q": f"{r['p_bh']:.3g}",
+                    "s": "yes" if r["significant"] else "no",
+                    "dz": _f(r["d_z"], 3),
+                }
+                for r in st["posthoc_emg"]["tests"]
+            ]
+            lines += [
+                "### Post-hoc paired t-tests (adaptive - static), Benjamini-Hochberg",
+                "",
+                _md_table(
+                    ph,
+                    [
+                        ("m", "muscle"),
+                        ("p", "payload"),
+                        ("n", "pairs"),
+                        ("d", "mean diff (pp)"),
+                        ("pv", "p"),
+                        ("q", "p (BH)"),
+                        ("s", "significant"),
+                        ("dz", "d_z"),
+                    ],
+                ),
+                "",
+            ]
+    if figs:
+        lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------- figures
+
+
+def fig_surfaces(opt: dict, path: Path) -> Path:
+    g = opt["grid"]
+    a, p = np.asarray(g["assistance"]), np.asarray(g["payload"])
+    panels = [(k, np.asarray(v)) for k, v in g["surfaces"].items()] + [
+        ("j_tot", np.asarray(g["j_tot"]))
+    ]
+    ncol = 3
+    nrow = math.ceil(len(panels) / ncol)
+    w, h = 300, 240
+    fig = dr.Figure(
+        ncol * (w + 90) + 40, nrow * (h + 90) + 50, "Optimisation functions (GP posterior means)"
+    )
+    for i, (name, z) in enumerate(panels):
+        x0 = 70 + (i % ncol) * (w + 90)
+        y0 = 70 + (i // ncol) * (h + 90)
+        ax = fig.axes(
+            (x0, y0, x0 + w - 40, y0 + h - 40),
+            (a[0], a[-1]),
+            (optspace.payload_kg(p[0]), optspace.payload_kg(p[-1])),
+            title=name,
+            xlabel="assistance (-1 low, +1 strong)",
+            ylabel="payload kg",
+        )
+        vmin, vmax = ax.heatmap(z)
+        ax.frame()
+        ax.colourbar(vmin, vmax)
+    return fig.save(path)
+
+
+def fig_gradient(opt: dict, path: Path) -> Path:
+    g = opt["grid"]
+    fig = dr.Figure(620, 560, "J_tot, optimal assistance per payload and the exponential fit")
+    ax = fig.axes(
+        (80, 60, 500, 440),
+        (-1, 1),
+        (-1, 1),
+        xlabel="assistance A (normalised)",
+        ylabel="payload P (normalised)",
+    )
+    vmin, vmax = ax.heatmap(np.asarray(g["j_tot"]))
+    opts = opt.get("optimal_assistance", [])
+    inner = [r for r in opts if r["kind"] == "interior"]
+    bnd = [r for r in opts if r["kind"] != "interior"]
+    ax.points([r["assistance_opt"] for r in inner], [r["payload"] for r in inner])
+    ax.points([r["assistance_opt"] for r in bnd], [r["payload"] for r in bnd], col=(255, 255, 255))
+    xs = np.linspace(-1, 1, 200)
+    fit = opt.get("exponential_fit")
+    if fit:
+        ax.line(xs, fit["a"] * np.exp(fit["b"] * xs) + fit["c"], col=(255, 255, 255), width=3)
+    pa = optspace.PAPER
+    ax.line(xs, pa["a"] * np.exp(pa["b"] * xs) + pa["c"], col=(255, 127, 14), width=2)
+    ax.frame()
+    ax.colourbar(vmin, vmax, "J_tot")
+    fig.legend(
+        (90, 492),
+        [
+            ("optima (red: interior, white: boundary)", (214, 39, 40)),
+            ("fit to these optima (white)", (255, 255, 255)),
+            ("paper: 0.72 exp(1.1 A) - 1.2", (255, 127, 14)),
+        ],
+    )
+    return fig.save(path)
+
+
+def fig_confusion(pipe: dict, path: Path) -> Path:
+    cm = np.asarray(pipe["confusion_matrix"]["counts"], float)
+    rows = pipe["confusion_matrix"]["rows_true"]
+    cols = pipe["confusion_matrix"]["columns_predicted"]
+    cell = 80
+    fig = dr.Figure(
+        140 + cell * len(cols) + 60,
+        110 + cell * len(rows) + 60,
+        f"Pipeline confusion matrix (accuracy {100 * pipe['accuracy']:.1f} %)",
+    )
+    x0, y0 = 120, 70
+    tot = cm.sum(axis=1, keepdims=True)
+    frac = np.divide(cm, tot, out=np.zeros_like(cm), where=tot > 0)
+    for i in range(len(rows)):
+        for j in range(len(cols)):
+            box = (x0 + j * cell, y0 + i * cell, x0 + (j + 1) * cell, y0 + (i + 1) * cell)
+            fig.draw.rectangle(box, fill=dr.colour(frac[i, j]), outline="black")
+            fig.text(
+                ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2),
+                f"{int(cm[i, j])}",
+                fill="white" if frac[i, j] < 0.6 else "black",
+                anchor="mm",
+            )
+        fig.text((x0 - 8, y0 + (i + 0.5) * cell), rows[i], anchor="rm")
+    for j, c in enumerate(cols):
+        fig.text((x0 + (j + 0.5) * cell, y0 + len(rows) * cell + 8), c, anchor="ma")
+    fig.text(
+        (x0 + len(cols) * cell / 2, y0 + len(rows) * cell + 30), "predicted (on time)", anchor="ma"
+    )
+    fig.vtext((30, y0 + len(rows) * cell / 2), "true class")
+    return fig.save(path)
+
+
+def fig_boxplots(results: pd.DataFrame, protocol: str, stat: str, path: Path) -> Path | None:
+    r = results[(results["protocol"] == protocol) & (results["condition"] != "no_exo")]
+    if r.empty:
+        return None
+    col = f"reduction_{stat}_pct"
+    per = r.groupby(["condition", "payload_kg", "muscle", "subject_id"], as_index=False)[col].mean()
+    conds = [c for c in CONDITION_ORDER if c in set(per["condition"])]
+    muscles = sorted(set(per["muscle"]), key=lambda m: (m[:2] not in ("es",), m))
+    payloads = sorted(set(per["payload_kg"].astype(float)))
+    lo, hi = float(per[col].min()), float(per[col].max())
+    pad = 0.05 * (hi - lo if hi > lo else 1.0)
+    w, h = 120 + 70 * len(muscles), 260
+    fig = dr.Figure(
+        w + 40,
+        60 + len(payloads) * (h + 40) + 30 + 18 * len(conds),
+        f"{protocol}: EMG {stat} reduction vs no exoskeleton (per subject)",
+    )
+    for k, kg in enumerate(payloads):
+        y0 = 60 + k * (h + 40)
+        ax = fig.axes(
+            (80, y0, w, y0 + h - 30),
+            (-0.5, len(muscles) - 0.5),
+            (lo - pad, hi + pad),
+            title=f"{kg:g} kg",
+            ylabel=f"{stat} reduction %",
+        )
+        ax.frame(xticks=range(len(muscles)), xticklabels=muscles, grid=True)
+        ax.hline(0.0)
+        bw = 0.8 / len(conds)
+        for i, m in enumerate(muscles):
+            for j, c in enumerate(conds):
+                v = per[
+                    (per["muscle"] == m)
+                    & (per["condition"] == c)
+                    & np.isclose(per["payload_kg"], kg)
+                ][col]
+                ax.boxplot(i - 0.4 + bw * (j + 0.5), v.to_numpy(), bw * 0.9, dr.PALETTE[j])
+    fig.legend(
+        (90, 60 + len(payloads) * (h + 40)), [(c, dr.PALETTE[j]) for j, c in enumerate(conds)]
+    )
+    return fig.save(path)

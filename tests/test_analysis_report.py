@@ -1,0 +1,118 @@
+"""A campaign folder from synthetic tables through analyse_campaign and write_report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from experiments.analysis import AnalysisError, report
+from experiments.analysis.synthetic import synthetic_decisions, synthetic_results
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    d = tmp_path_factory.mktemp("campaign")
+    synthetic_results(6, seed=1).to_parquet(d / "results.parquet")
+    synthetic_decisions(6, seed=1).to_parquet(d / "decisions.parquet")
+    written = report.analyse_campaign(d, restarts=0)
+    return d, written
+
+
+def test_analyse_writes_json_and_model_tables(campaign):
+    d, written = campaign
+    names = {p.name for p in written}
+    assert {
+        "optimization.json",
+        "stats.json",
+        "questionnaire.parquet",
+        "preferences.parquet",
+    } <= names
+    q = pd.read_parquet(d / "questionnaire.parquet")
+    assert set(q["source"]) == {"model"}
+    assert q["j_dsc"].between(0, 1).all()
+    opt = json.loads((d / "optimization.json").read_text())
+    assert opt["sources"]["discomfort"] == "model"
+    assert opt["emg_metric"] == "j_emg_mean_all"
+    assert opt["paper"]["b"] == 1.1
+    st = json.loads((d / "stats.json").read_text())
+    # planted adaptive gain 8 pp in the synthetic validation back EMG
+    e = st["lmm_emg"]["effect"]
+    assert e["ci_low"] < 8.0 < e["ci_high"]
+    assert st["pipeline"]["n_decisions"] == 6 * 9
+
+
+def test_report_and_figures(campaign):
+    d, _ = campaign
+    paths = report.write_report(d)
+    assert paths[0] == d / "report.md"
+    md = paths[0].read_text()
+    for s in (
+        "Headline numbers beside the paper",
+        "16.92",
+        "8.15",
+        "82.41",
+        "0.405",
+        "simulated",
+        "model",
+    ):
+        assert s in md, s
+    pngs = [p for p in paths if p.suffix == ".png"]
+    assert {p.name for p in pngs} >= {
+        "optimization_surfaces.png",
+        "gradient_fit.png",
+        "confusion_matrix.png",
+        "emg_baseline_mean.png",
+        "emg_validation_peak.png",
+    }
+    for p in pngs:
+        with Image.open(p) as im:
+            assert im.format == "PNG" and im.size[0] > 200
+            assert np.asarray(im).std() > 5  # not blank
+    assert not list(d.glob(".report.md.*")) and not list(d.glob(".figures.tmp-*"))
+
+
+def test_headline_verdict_rule():
+    # paper strong 5 kg back mean 6.32: inside [5, 7] agrees, outside [7, 9] disagrees
+    assert report._verdict_ci(6.32, 5, 7).startswith("agrees")
+    assert "disagrees" in report._verdict_ci(6.32, 7, 9)
+    lo, hi = report.wilson(82, 100)
+    assert lo < 0.82 < hi and hi - lo == pytest.approx(0.152, abs=0.01)
+
+
+def test_failed_report_leaves_previous_files(tmp_path):
+    synthetic_results(3, protocols=("validation",)).to_parquet(tmp_path / "results.parquet")
+    report.write_report(tmp_path)
+    before = (tmp_path / "report.md").read_text()
+    figs = sorted(p.name for p in (tmp_path / "figures").iterdir())
+    bad = pd.read_parquet(tmp_path / "results.parquet").drop(columns=["muscle_group"])
+    bad.to_parquet(tmp_path / "results.parquet")
+    with pytest.raises(AnalysisError, match="muscle_group"):
+        report.write_report(tmp_path)
+    assert (tmp_path / "report.md").read_text() == before
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == figs
+
+
+def test_missing_results_is_one_line_error(tmp_path):
+    with pytest.raises(AnalysisError, match="no results.parquet"):
+        report.write_report(tmp_path)
+
+
+def test_crash_while_drawing_keeps_previous_figures(tmp_path, monkeypatch):
+    synthetic_results(3, protocols=("validation",)).to_parquet(tmp_path / "results.parquet")
+    report.write_report(tmp_path)
+    before = (tmp_path / "report.md").read_text()
+    figs = sorted(p.name for p in (tmp_path / "figures").iterdir())
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(report, "fig_boxplots", boom)
+    with pytest.raises(RuntimeError):
+        report.write_report(tmp_path)
+    assert (tmp_path / "report.md").read_text() == before
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == figs
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
