@@ -1,0 +1,28 @@
+"""Virtual subjects drawn from the paper's demographics (healthy young men).
+
+Stature 176.0 +- 5.3 cm within the study's 160-200 cm eligibility, mass 72.0 +- 8.2 kg; each
+subject ``n`` is drawn from its own seeded stream, so subject 3 is the same person in every
+campaign that uses the same cohort seed, whatever the cohort size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.anthropometry import Subject
+
+HEIGHT_M = (1.760, 0.053)
+MASS_KG = (72.0, 8.2)
+HEIGHT_LIMITS_M = (1.60, 2.00)
+MASS_LIMITS_KG = (50.0, 110.0)
+MEAN_SUBJECT = Subject(height_m=HEIGHT_M[0], mass_kg=MASS_KG[0], id="mean")
+
+
+def virtual_subject(n: int, *, cohort_seed: int = 0) -> Subject:
+    """Subject ``n`` (0, 1, ...) of the cohort with seed ``cohort_seed``."""
+    if n < 0:
+        raise ValueError(f"subject number must be >= 0, got {n}")
+    rng = np.random.default_rng([cohort_seed, n, 17])
+    h = float(np.clip(rng.normal(*HEIGHT_M), *HEIGHT_LIMITS_M))
+    m = float(np.clip(rng.normal(*MASS_KG), *MASS_LIMITS_KG))
+    return Subject(height_m=round(h, 4), mass_kg=round(m, 2), id=f"s{n:02d}")
