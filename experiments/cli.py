@@ -162,6 +162,118 @@ def _run_bench(args) -> int:
     return bench_main(out=args.out)
 
 
+def _add_campaign(sub) -> None:
+    p = sub.add_parser(
+        "campaign",
+        help="run a virtual cohort's trials in parallel (resumable), then the analysis and report",
+        description="A campaign: every trial of the paper's baseline study (stoop lifting, "
+        "3 no-exoskeleton + 3 levels x 3 payloads, or the 8-condition fractional design) or of "
+        "the validation study (no exoskeleton, static, adaptive) for N virtual subjects; each "
+        "trial written atomically to DIR/trials/<trial_id>/, campaign.json tracking each "
+        "trial's status, then results.parquet, the analysis and report.md (docs/campaigns.md).",
+    )
+    p.add_argument("protocol", choices=("baseline", "validation"))
+    p.add_argument("--subjects", type=int, default=12, help="virtual subjects (default 12)")
+    p.add_argument("--workers", type=int, default=None, help="trials at once (default: 1 "
+                   "local; the cluster's CPUs with ray)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local worker processes (spawn) or Ray tasks (pip install exolift[ray])")
+    p.add_argument("--ray-address", default=None,
+                   help="Ray cluster address for --backend ray (default: $RAY_ADDRESS, else a "
+                   "local Ray instance)")
+    p.add_argument("--resume", action="store_true",
+                   help="finish the campaign in --out: skip finished trials, redo the others")
+    p.add_argument("--design", choices=("full", "fractional"), default="full",
+                   help="baseline: all 12 conditions or the paper's 8-condition fractional design")
+    p.add_argument("--perception", choices=("oracle", "vision", "confusion"), default="oracle",
+                   help="payload class source of the adaptive trials (default: oracle)")
+    p.add_argument("--seed", type=int, default=0, help="campaign seed (every trial's seed "
+                   "derives from it, the subject, condition and payload)")
+    p.add_argument("--cohort-seed", type=int, default=0, help="seed of the virtual cohort")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="baseline acquisition length (default 30 s; shorter for demos/tests)")
+    p.add_argument("--cycles", type=int, default=None,
+                   help="baseline lifting cycles (default 7)")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="validation rounds, each box lifted once per round (default 3)")
+    p.add_argument("--no-report", action="store_true",
+                   help="stop after results.parquet (no analysis or report)")
+    p.add_argument("--out", type=Path, required=True, help="campaign folder")
+    p.set_defaults(func=_run_campaign)
+
+
+def _run_campaign(args) -> int:
+    from experiments.backends import make_backend
+    from experiments.campaign import CampaignDesign, build_results, run_campaign
+
+    design = CampaignDesign(
+        protocol=args.protocol,
+        design=args.design,
+        subjects=args.subjects,
+        seed=args.seed,
+        cohort_seed=args.cohort_seed,
+        perception=args.perception,
+        duration_s=args.duration_s,
+        cycles=args.cycles,
+        rounds=args.rounds,
+    )
+    workers = args.workers
+    if workers is not None and workers < 1:
+        from experiments.backends import BackendError
+
+        raise BackendError(f"--workers must be at least 1, got {workers}")
+    with make_backend(args.backend, workers, ray_address=args.ray_address) as backend:
+        res = run_campaign(
+            args.out, design, backend, resume=args.resume, analyse=not args.no_report
+        )
+    if args.no_report and res.done + res.skipped > 0:
+        try:
+            build_results(args.out)
+        except Exception as exc:  # noqa: BLE001 - reported below as the analysis error
+            res.analysis_error = str(exc)
+    print(
+        f"campaign {args.protocol} in {args.out}: {res.done} run, {res.skipped} already done, "
+        f"{res.failed} failed of {res.total} trials in {res.wall_s:.0f} s"
+    )
+    for tid, err in sorted(res.failures.items()):
+        print(f"  failed {tid}: {err}", file=sys.stderr)
+    if res.analysis_error:
+        print(f"exolift: error: analysis: {res.analysis_error}", file=sys.stderr)
+    elif not args.no_report and (args.out / "report.md").exists():
+        print(f"report: {args.out / 'report.md'}")
+    if res.failed:
+        print(
+            f"exolift: error: {res.failed} trial(s) failed (see campaign.json); "
+            "rerun with --resume to retry them",
+            file=sys.stderr,
+        )
+    return 0 if res.ok else 1
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="(re)build results.parquet if missing and write the analysis and report.md",
+        description="The analysis (optimization.json / stats.json) and report.md with figures "
+        "of an existing campaign folder; results.parquet is built from the trial folders if "
+        "missing (or always with --rebuild).",
+    )
+    p.add_argument("dir", type=Path, help="campaign folder")
+    p.add_argument("--rebuild", action="store_true",
+                   help="rebuild results.parquet from the trial folders even if it exists")
+    p.set_defaults(func=_run_report)
+
+
+def _run_report(args) -> int:
+    from experiments.campaign import CampaignError, build_and_analyse
+
+    if not args.dir.is_dir():
+        raise CampaignError(f"{args.dir} is not a folder; pass a campaign folder")
+    files = build_and_analyse(args.dir, rebuild=args.rebuild)
+    print(f"wrote {len(files)} files in {args.dir}; report: {args.dir / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="exolift",
@@ -171,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(sub)
     _add_trial(sub)
     _add_bench(sub)
+    _add_campaign(sub)
+    _add_report(sub)
     return parser
 
 
@@ -179,8 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from sim.anthropometry import SubjectError
-    from sim.errors import ExoliftError
     from sim.boxes import CatalogueError, UnknownBoxTypeError, UnknownLayoutError
+    from sim.errors import ExoliftError
     from sim.paths import MissingAssetError
 
     try:

@@ -235,7 +235,7 @@ class Trial:
                 layouts.append((f"b{k}", types[k % len(types)], pool[0]))
             slots = [(2.5, 0.8), (2.5, 0.0), (2.5, -0.8)]
             rounds = []
-            for _ in range(3):
+            for _ in range(spec.motion.rounds):
                 perm = self.rng.permutation(3)
                 order = self.rng.permutation(3)
                 rounds.append([(layouts[i][0], slots[perm[i]]) for i in order])
@@ -333,6 +333,13 @@ class Trial:
         self._jpd, self._jrd = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         self._jac_hand: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.soles = [m.site(HUMAN_PREFIX + f"foot_{s}_sole").id for s in ("l", "r")]
+        feet = {m.body(HUMAN_PREFIX + f"foot_{s}").id for s in ("l", "r")}
+        self._feet_geoms = {
+            g: (int(m.geom_contype[g]), int(m.geom_conaffinity[g]))
+            for g in range(m.ngeom)
+            if m.geom_bodyid[g] in feet and (m.geom_contype[g] or m.geom_conaffinity[g])
+        }
+        self._feet_off = False
         self._jfeet = np.zeros((12, m.nv))
         self.exo_v = np.array(
             [v for v in range(m.nv) if m.joint(m.dof_jntid[v]).name.startswith(EXO_PREFIX)],
@@ -534,6 +541,13 @@ class Trial:
         self._li = 0
         self._wall = 0.0
 
+    def _set_feet_contacts(self, on: bool) -> None:
+        """Walking is kinematic: the feet's floor contacts are off while the pelvis is guided."""
+        m = self.model
+        for g, (ct, ca) in self._feet_geoms.items():
+            m.geom_contype[g], m.geom_conaffinity[g] = (ct, ca) if on else (0, 0)
+        self._feet_off = not on
+
     @property
     def time_s(self) -> float:
         return self.k * self.spec.physics_dt_s
@@ -552,6 +566,9 @@ class Trial:
             ev = self._events[self._ev_i]
             self._ev_i += 1
             self.held = self._event(ev, t, self.held, self.grasp_log)
+        walking = bool(self._guide_all[k])
+        if walking != self._feet_off:
+            self._set_feet_contacts(not walking)
         mujoco.mj_step1(m, d)
         log_now = k % self.steps_per_log == 0 and self._li < self.n_log
         self.drive.control(t)

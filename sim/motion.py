@@ -73,6 +73,7 @@ class MotionParams:
         motion_fraction: fraction of a beat spent moving (the rest is the hold at either end).
         walk_speed_m_s: cruising walking speed (validation protocol).
         step_length_m: step length per metre of stature (sets the cadence with the speed).
+        rounds: rounds of the validation protocol (each box is lifted once per round).
         variation: relative size of the per-subject variation (0 gives the nominal motion).
     """
 
@@ -84,6 +85,7 @@ class MotionParams:
     motion_fraction: float = 0.75
     walk_speed_m_s: float = 1.0
     step_length_m: float = 0.36
+    rounds: int = 3
     variation: float = 1.0
 
     def __post_init__(self) -> None:
@@ -101,6 +103,8 @@ class MotionParams:
             raise MotionError("motion_fraction must be in [0.3, 1]")
         if not (0.2 <= self.walk_speed_m_s <= 2.0):
             raise MotionError("walk_speed_m_s must be in [0.2, 2.0] m/s")
+        if self.rounds < 1:
+            raise MotionError("rounds must be at least 1")
         if self.variation < 0:
             raise MotionError("variation must be >= 0")
 
@@ -478,7 +482,7 @@ class _Builder:
             s = dist * float(minimum_jerk(u))
             # gait phase advances with distance: one stride (two steps) per 2*step metres
             phi = math.pi * s / step
-            amp = float(np.clip(min(u, 1 - u) * 6.0, 0.0, 1.0))  # ramp the stepping in and out
+            amp = float(minimum_jerk(min(u, 1 - u) * 5.0))  # ramp the stepping in and out
             j = j0.copy()
             for side, off in (("l", 0.0), ("r", math.pi)):
                 p = phi + off
@@ -486,7 +490,8 @@ class _Builder:
                 swing = max(0.0, math.sin(p + 0.6)) ** 2
                 j[i[f"knee_flexion_{side}"]] += amp * math.radians(5.0 + 50.0 * swing)
                 j[i[f"ankle_dorsiflexion_{side}"]] += amp * math.radians(6.0) * math.sin(p - 0.8)
-                j[i[f"shoulder_flexion_{side}"]] -= amp * math.radians(12.0) * math.sin(p)
+                if self.held_mass == 0.0:  # the arms swing only when the hands are free
+                    j[i[f"shoulder_flexion_{side}"]] -= amp * math.radians(12.0) * math.sin(p)
             # pelvis height drops with the knees a little, leans forward a little
             z = local0[1] - amp * 0.015 * self.kin.subject.height_m * (1 - math.cos(2 * phi)) / 2
             cy, sy = math.cos(yaw), math.sin(yaw)
@@ -504,8 +509,9 @@ class _Builder:
         dyaw = (to_yaw - yaw0 + math.pi) % (2 * math.pi) - math.pi
         if abs(dyaw) < 1e-6:
             return
-        duration = 0.6 + 0.9 * abs(dyaw) / math.pi
+        duration = 1.0 + 1.0 * abs(dyaw) / math.pi
         n = max(2, round(duration * SAMPLE_HZ))
+        cycles = max(1, round(duration * 0.9))  # stepping in place at ~0.9 strides/s
         j0, local = self._pose(0.0)
         i = self.kin.idx
         for k in range(n):
@@ -513,10 +519,10 @@ class _Builder:
             yaw = yaw0 + dyaw * float(minimum_jerk(u))
             self.stance = (x0, y0, yaw)
             j = j0.copy()
-            phi = 2 * math.pi * 2 * u  # two steps in place
+            phi = 2 * math.pi * cycles * u
             amp = math.sin(math.pi * u)
             for side, off in (("l", 0.0), ("r", math.pi)):
-                lift = max(0.0, math.sin(phi + off))
+                lift = max(0.0, math.sin(phi + off)) ** 2
                 j[i[f"hip_flexion_{side}"]] += amp * math.radians(15.0) * lift
                 j[i[f"knee_flexion_{side}"]] += amp * math.radians(30.0) * lift
             self._emit(np.array(local), j, "turn", target)
@@ -671,7 +677,7 @@ def validation_reference(
     style = draw_style(params, rng)
     b = _Builder(kin=kin, style=style, params=params)
     spec = {name: (bt, mass) for name, bt, mass in boxes}
-    drop_y = {name: y for (name, _, _), y in zip(boxes, (0.55, 0.0, -0.55), strict=False)}
+    drop_y = {name: y for (name, _, _), y in zip(boxes, (0.9, 0.0, -0.9), strict=False)}
     move = params.beat_s * params.motion_fraction * style.timing_scale
     first_positions = {}
     for round_k, round_boxes in enumerate(rounds):
