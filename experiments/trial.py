@@ -41,11 +41,12 @@ from sim.motion import (
     Reference,
     baseline_reference,
     coords_to_state,
+    hold_reference,
     validation_reference,
 )
 from sim.scene import EXO_PREFIX, HUMAN_PREFIX, SceneConfig, build_spec
 
-PROTOCOLS = ("baseline", "validation")
+PROTOCOLS = ("baseline", "validation", "hold")
 CONDITIONS = ("no_exo", "low", "medium", "strong", "static", "adaptive")
 PAYLOADS_KG = (5.0, 10.0, 15.0)
 GRAVITY = 9.81
@@ -88,6 +89,7 @@ class TrialSpec:
     log_hz: float = 200.0
     tracking: TrackingGains = field(default_factory=TrackingGains)
     box_type: str | None = None  # baseline: the box's type (default: first training type)
+    hold_depth: float = 0.5  # "hold" protocol (static hold of a posture, for checks): depth
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -96,7 +98,7 @@ class TrialSpec:
             raise TrialError(
                 f"unknown condition {self.condition!r}; use one of {', '.join(CONDITIONS)}"
             )
-        if self.protocol == "baseline" and self.payload_kg not in PAYLOADS_KG:
+        if self.protocol != "validation" and self.payload_kg not in PAYLOADS_KG:
             raise TrialError(
                 f"payload {self.payload_kg:g} kg is not one of 5, 10, 15; pass --payload-kg 5|10|15"
             )
@@ -185,6 +187,7 @@ class TrialResult:
     drive: ExoDrive
     qpos: np.ndarray  # (n_log, nq) full state at the log ticks, for static optimisation
     qvel: np.ndarray
+    qacc: np.ndarray  # (n_log, nv) the accelerations the physics produced at those ticks
     model: mujoco.MjModel
     joint_torques: dict  # joint -> (n_log,) torque of the human's joint actuators (Nm)
     sink_m: tuple
@@ -216,7 +219,22 @@ class Trial:
         catalogue = load_catalogue()
         types, _ = catalogue.split(held_out=False)
         motion_rng = np.random.default_rng([spec.seed, 1])
-        if spec.protocol == "baseline":
+        if spec.protocol == "hold":
+            type_id = spec.box_type or types[0]
+            layout = catalogue.layouts_for(spec.payload_kg, held_out=False)[0]
+            ref, info = hold_reference(
+                spec.subject,
+                depth=spec.hold_depth,
+                box_mass_kg=catalogue.layout(layout).payload_kg,
+                duration_s=spec.motion.duration_s,
+                params=spec.motion,
+                rng=motion_rng,
+            )
+            self._hold_hands = info["hands"]
+            placements = (
+                BoxPlacement("b0", type_id, layout, (info["hands"][0], 0.0), -math.pi / 2),
+            )
+        elif spec.protocol == "baseline":
             type_id = spec.box_type or types[0]
             layout = catalogue.layouts_for(spec.payload_kg, held_out=False)[0]
             box_type = catalogue.box_type(type_id)
@@ -340,6 +358,11 @@ class Trial:
             if m.geom_bodyid[g] in feet and (m.geom_contype[g] or m.geom_conaffinity[g])
         }
         self._feet_off = False
+        self._bad_warnings = [
+            (mujoco.mjtWarning.mjWARN_BADQACC, "non-finite or huge acceleration"),
+            (mujoco.mjtWarning.mjWARN_BADQVEL, "non-finite or huge velocity"),
+            (mujoco.mjtWarning.mjWARN_BADQPOS, "non-finite or huge position"),
+        ]
         self._jfeet = np.zeros((12, m.nv))
         self.exo_v = np.array(
             [v for v in range(m.nv) if m.joint(m.dof_jntid[v]).name.startswith(EXO_PREFIX)],
@@ -391,6 +414,14 @@ class Trial:
         d.qpos[self.root_qadr : self.root_qadr + 7] = q[:7]
         d.qpos[self.root_qadr + 2] += z_offset
         d.qpos[self.j_qadr] = q[7:]
+        if self.spec.protocol == "hold":
+            # the box hangs from the hands: its handles' midpoint at the grips' midpoint
+            mujoco.mj_kinematics(m, d)
+            name = self.placements[0].name
+            grips = 0.5 * (d.site_xpos[self.grip[0]] + d.site_xpos[self.grip[1]])
+            handles = 0.5 * sum(d.site_xpos[h] for h in self.handles[name])
+            a = self.box_qadr[name]
+            d.qpos[a : a + 3] += grips - handles
         if self.spec.exo:
             # the exoskeleton's free belt keeps its model-pose offset from the pelvis
             belt = m.joint(EXO_PREFIX + "belt_free").qposadr[0]
@@ -517,6 +548,7 @@ class Trial:
         self.tau_log = np.zeros((n_log, len(self.joints)))
         self._qpos_log = np.zeros((n_log, m.nq))
         self._qvel_log = np.zeros((n_log, m.nv))
+        self._qacc_log = np.zeros((n_log, m.nv))
         self._res_sq = np.zeros(2)
         self._res_peak = np.zeros(2)
         self._res_n = 0
@@ -528,6 +560,11 @@ class Trial:
         self._hip_exo = (
             [m.joint(EXO_PREFIX + f"hip_{s}").dofadr[0] for s in ("l", "r")] if spec.exo else []
         )
+        # events at time 0 (boxes set out, a box already in the hands) happen before the pre-roll
+        mujoco.mj_kinematics(m, d)
+        while self._ev_i < len(self._events) and self._events[self._ev_i].time_s <= 1e-12:
+            self.held = self._event(self._events[self._ev_i], 0.0, self.held, self.grasp_log)
+            self._ev_i += 1
         # pre-roll: hold the initial reference so that contacts and couplings settle
         for _ in range(int(round(preroll_s / dt))):
             mujoco.mj_step1(m, d)
@@ -582,6 +619,7 @@ class Trial:
         self._qacc_prev[:] = d.qacc
         if log_now:
             # after step2 the forces and constraint rows are those of the state at time t
+            self._qacc_log[li] = d.qacc
             self._log_tick(
                 self.log,
                 self._drive_cols,
@@ -594,7 +632,7 @@ class Trial:
                 self._hip_exo,
             )
             self._li += 1
-        if k % 50 == 0:
+        if k % 50 == 0 or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
             self._check(t)
         self.k += 1
         self._wall += time.perf_counter() - t0
@@ -677,6 +715,7 @@ class Trial:
             drive=self.drive,
             qpos=self._qpos_log[:n],
             qvel=self._qvel_log[:n],
+            qacc=self._qacc_log[:n],
             model=self.model,
             joint_torques={j: self.tau_log[:n, i].copy() for i, j in enumerate(self.joints)},
             sink_m=self.sink_m,
@@ -870,6 +909,11 @@ class Trial:
 
     def _check(self, t: float) -> None:
         d = self.data
+        for w, what in self._bad_warnings:
+            if d.warning[w].number > 0:
+                raise DivergenceError(
+                    f"t={t:.3f} s: MuJoCo found a {what} (the simulation blew up and was reset)"
+                )
         if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             raise DivergenceError(f"t={t:.3f} s: the state became non-finite (NaN or inf)")
         vmax = float(np.max(np.abs(d.qvel[self.human_v])))

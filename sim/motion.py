@@ -45,7 +45,7 @@ PHASES = {"stand": 0, "walk": 1, "turn": 2, "lower": 3, "bottom": 4, "lift": 5}
 #: Stoop: trunk near horizontal with almost straight knees; squat: deep knee bend, upright trunk.
 STYLE_BOTTOM_DEG = {
     "stoop": {"hip_flexion": 75.0, "l5s1_flexion": 36.0, "knee_flexion": 22.0},
-    "squat": {"hip_flexion": 95.0, "l5s1_flexion": 18.0, "knee_flexion": 105.0},
+    "squat": {"hip_flexion": 110.0, "l5s1_flexion": 38.0, "knee_flexion": 80.0},
 }
 STYLE_BOTTOM_DEG["mixed"] = {
     k: 0.5 * (STYLE_BOTTOM_DEG["stoop"][k] + STYLE_BOTTOM_DEG["squat"][k])
@@ -352,15 +352,29 @@ def solve_depth(
 ) -> float:
     """Depth at which the balanced posture puts the hands at height ``hand_z`` (bisection)."""
 
+    def feasible(depth: float) -> bool:
+        try:
+            j, _ = kin.pose(posture(kin, style, depth), box_mass_kg=box_mass_kg)
+            check_ranges(kin, j)
+        except MotionError:
+            return False
+        return True
+
     def z_at(depth: float) -> float:
         _, info = kin.pose(posture(kin, style, depth), box_mass_kg=box_mass_kg)
         return info["hands"][1]
 
-    lo, hi = 0.2, 1.35
+    lo, hi = 0.2, 1.6
+    if not feasible(hi):  # the deepest balanced posture within the joint ranges
+        a, b = lo, hi
+        for _ in range(30):
+            mid = 0.5 * (a + b)
+            a, b = (mid, b) if feasible(mid) else (a, mid)
+        hi = a
     if z_at(hi) > hand_z:
         raise MotionError(
-            f"the handles at {hand_z:.2f} m are out of reach for this subject in this style; "
-            "use a taller box or the squat/mixed style"
+            f"the handles at {hand_z:.2f} m are out of reach for this subject in this style "
+            "(balanced, within the joint ranges); use a taller box or another style"
         )
     if z_at(lo) < hand_z:
         return lo
@@ -618,8 +632,9 @@ def baseline_reference(
     kin = HumanKinematics(subject)
     style = draw_style(params, rng)
     hand_z = _handle_height(box_type)
-    depth = solve_depth(kin, style, hand_z, box_mass_kg=0.0)
-    _, info = kin.pose(posture(kin, style, depth))
+    # the balance at the bottom counts the box (the subject anticipates it)
+    depth = solve_depth(kin, style, hand_z, box_mass_kg=box_mass_kg)
+    _, info = kin.pose(posture(kin, style, depth), box_mass_kg=box_mass_kg)
     box_x = info["hands"][0]
     beat = params.beat_s
     move = beat * params.motion_fraction * style.timing_scale
@@ -689,8 +704,8 @@ def validation_reference(
         b.stand(params.lead_in_s if round_k == 0 else 0.5)
         for name, xy in round_boxes:
             box_type, mass = spec[name]
-            depth = solve_depth(kin, style, _handle_height(box_type), box_mass_kg=0.0)
-            _, info = kin.pose(posture(kin, style, depth))
+            depth = solve_depth(kin, style, _handle_height(box_type), box_mass_kg=mass)
+            _, info = kin.pose(posture(kin, style, depth), box_mass_kg=mass)
             reach = info["hands"][0]
             x0, y0, _ = b.stance
             goal = np.asarray(xy, dtype=float)
@@ -724,6 +739,31 @@ class PlaceEvent(Event):
 
     xy: tuple[float, float] = (0.0, 0.0)
     yaw: float = 0.0
+
+
+def hold_reference(
+    subject: Subject,
+    *,
+    depth: float,
+    box_mass_kg: float = 0.0,
+    duration_s: float = 2.0,
+    params: MotionParams | None = None,
+    rng: np.random.Generator,
+    box: str = "b0",
+) -> tuple[Reference, dict]:
+    """A static hold: the subject holds a posture (``depth`` of its style) still for
+    ``duration_s``, with a box grasped from the start. Returns the reference and the hands'
+    position (x, z) where the trial puts the box (used by tests against hand calculations).
+    """
+    params = params or MotionParams()
+    kin = HumanKinematics(subject)
+    style = draw_style(params, rng)
+    b = _Builder(kin=kin, style=style, params=params)
+    b.held_mass = box_mass_kg
+    b.events.append(Event(0.0, "grasp", box))
+    b.hold(depth, duration_s, "bottom", box)
+    _, info = kin.pose(posture(kin, style, depth), box_mass_kg=box_mass_kg)
+    return b.reference({box: (info["hands"][0], 0.0, -math.pi / 2)}), {"hands": info["hands"]}
 
 
 def with_params(params: MotionParams, **changes) -> MotionParams:
