@@ -80,16 +80,66 @@ def muscle_gains(
         jac = tendon_jacobian(model, data)[tendons]  # dL/dq (muscles, nv)
         length = data.ten_length[tendons]
         vel = jac @ qvel[k]
-        g = np.empty(len(acts))
-        b = np.empty(len(acts))
-        for i in range(len(acts)):
-            g[i] = mujoco.mju_muscleGain(length[i], vel[i], lr[i], acc0[i], prm[i])
-            b[i] = mujoco.mju_muscleBias(length[i], lr[i], acc0[i], bprm[i])
+        g = muscle_gain(length, vel, lr, acc0, prm)
+        b = muscle_bias(length, lr, acc0, bprm)
         # generalised force of muscle i at activation a: jac[i] * (g_i a + b_i)
         jd = jac[:, dofs].T  # (joints, muscles)
         gains[k] = jd * g[None, :]
         passive[k] = jd @ b
     return gains, passive
+
+
+def _unpack(lengthrange, acc0, prm):
+    rng0, rng1, force, scale, lmin, lmax, vmax, fpmax, fvmax = (prm[:, i] for i in range(9))
+    l0 = (lengthrange[:, 1] - lengthrange[:, 0]) / (rng1 - rng0)
+    f0 = np.where(force < 0, scale / acc0, force)
+    return rng0, l0, f0, lmin, lmax, vmax, fpmax, fvmax
+
+
+def _fl(x, lmin, lmax):
+    """MuJoCo's piecewise-quadratic active force-length curve (normalised length ``x``)."""
+    a = 0.5 * (lmin + 1.0)
+    b = 0.5 * (1.0 + lmax)
+    out = np.zeros_like(x)
+    m1 = (x > lmin) & (x <= a)
+    out[m1] = 0.5 * ((x[m1] - lmin[m1]) / (a[m1] - lmin[m1])) ** 2
+    m2 = (x > a) & (x <= 1.0)
+    out[m2] = 1.0 - 0.5 * ((1.0 - x[m2]) / (1.0 - a[m2])) ** 2
+    m3 = (x > 1.0) & (x <= b)
+    out[m3] = 1.0 - 0.5 * ((x[m3] - 1.0) / (b[m3] - 1.0)) ** 2
+    m4 = (x > b) & (x < lmax)
+    out[m4] = 0.5 * ((lmax[m4] - x[m4]) / (lmax[m4] - b[m4])) ** 2
+    return out
+
+
+def muscle_gain(length, velocity, lengthrange, acc0, prm) -> np.ndarray:
+    """MuJoCo's muscle gain ``-F0 FL(L) FV(V)`` for arrays of muscles (``mju_muscleGain``)."""
+    rng0, l0, f0, lmin, lmax, vmax, _, fvmax = _unpack(lengthrange, acc0, prm)
+    x = rng0 + (length - lengthrange[:, 0]) / l0
+    v = velocity / (l0 * vmax)
+    y = fvmax - 1.0
+    fv = np.where(
+        v <= -1.0,
+        0.0,
+        np.where(v <= 0.0, (v + 1.0) ** 2, np.where(v <= y, fvmax - (y - v) ** 2 / y, fvmax)),
+    )
+    return -f0 * _fl(x, lmin, lmax) * fv
+
+
+def muscle_bias(length, lengthrange, acc0, prm) -> np.ndarray:
+    """MuJoCo's passive muscle force (``mju_muscleBias``) for arrays of muscles."""
+    rng0, l0, f0, _, lmax, _, fpmax, _ = _unpack(lengthrange, acc0, prm)
+    x = rng0 + (length - lengthrange[:, 0]) / l0
+    b = 0.5 * (1.0 + lmax)
+    return np.where(
+        x <= 1.0,
+        0.0,
+        np.where(
+            x <= b,
+            -f0 * fpmax * 0.5 * ((x - 1.0) / (b - 1.0)) ** 2,
+            -f0 * fpmax * (0.5 + (x - b) / (b - 1.0)),
+        ),
+    )
 
 
 def solve_trial(

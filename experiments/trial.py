@@ -90,6 +90,7 @@ class TrialSpec:
     tracking: TrackingGains = field(default_factory=TrackingGains)
     box_type: str | None = None  # baseline: the box's type (default: first training type)
     hold_depth: float = 0.5  # "hold" protocol (static hold of a posture, for checks): depth
+    human_control_hz: float = 250.0  # rate of the computed-torque update of the human
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -101,6 +102,12 @@ class TrialSpec:
         if self.protocol != "validation" and self.payload_kg not in PAYLOADS_KG:
             raise TrialError(
                 f"payload {self.payload_kg:g} kg is not one of 5, 10, 15; pass --payload-kg 5|10|15"
+            )
+        steps_per_ctl = 1.0 / (self.physics_dt_s * self.human_control_hz)
+        if abs(steps_per_ctl - round(steps_per_ctl)) > 1e-9 or round(steps_per_ctl) < 1:
+            raise TrialError(
+                f"human control rate {self.human_control_hz:g} Hz is not an integer divisor of "
+                f"the physics rate {1 / self.physics_dt_s:g} Hz; choose e.g. 250 or 500 Hz"
             )
         steps_per_log = 1.0 / (self.physics_dt_s * self.log_hz)
         if abs(steps_per_log - round(steps_per_log)) > 1e-9 or round(steps_per_log) < 1:
@@ -378,6 +385,12 @@ class Trial:
             if m.actuator(a).name.startswith(EXO_PREFIX)
             and m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
         ]
+        # rows of the couplings (weld 6, connect 3) and the per-held-state follower sets
+        self._coupling_rows = sum(
+            6 if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD else 3 for i in self.coupling_eq
+        )
+        self._row_range = np.arange(self._coupling_rows + 12)
+        self._followers: dict = {}
         self._wscale = np.tile(np.r_[np.ones(3), np.full(3, SOLE_MOMENT_ARM_M)], 2)
 
     # -- helpers --------------------------------------------------------------------------
@@ -577,6 +590,8 @@ class Trial:
         self.k = 0
         self._li = 0
         self._wall = 0.0
+        self._control_every = int(round(1.0 / (spec.human_control_hz * dt)))
+        self._last_out = (np.zeros(6), 0.0)
 
     def _set_feet_contacts(self, on: bool) -> None:
         """Walking is kinematic: the feet's floor contacts are off while the pelvis is guided."""
@@ -610,7 +625,11 @@ class Trial:
         log_now = k % self.steps_per_log == 0 and self._li < self.n_log
         self.drive.control(t)
         self.just_released = False
-        out = self._control(k, log_now)
+        if k % self._control_every == 0:
+            self._last_out = self._control(k, True)
+        out = (self._last_out[0], self._tracking_error(k)) if log_now else None
+        if log_now:
+            self._accumulate(out)
         li = self._li
         if log_now:
             self._qpos_log[li] = d.qpos
@@ -670,15 +689,23 @@ class Trial:
         d.qfrc_applied[r_v : r_v + 6] = res
         if not log_now:
             return None
+        return res, float(np.sqrt(np.mean(e[6:] ** 2)))
+
+    def _tracking_error(self, k: int) -> float:
+        """RMS joint-angle error against the reference at step ``k`` (rad)."""
+        q_ref = self._c[k][5:]
+        e = q_ref - self.data.qpos[self.j_qadr]
+        return float(np.sqrt(np.mean(e * e)))
+
+    def _accumulate(self, out) -> None:
+        res, err = out
         f = float(np.linalg.norm(res[:3]))
         mo = float(np.linalg.norm(res[3:]))
         self._res_sq += (f * f, mo * mo)
         self._res_peak[:] = np.maximum(self._res_peak, (f, mo))
         self._res_n += 1
-        err = float(np.sqrt(np.mean(e[6:] ** 2)))
         self._track_sq += err * err
         self._track_n += 1
-        return res, err
 
     def finish(self) -> TrialResult:
         """Collect the logs of a finished (or stopped) run."""
@@ -738,25 +765,29 @@ class Trial:
         # weighted least norm: a sole moment costs as much as the force that gives it at
         # SOLE_MOMENT_ARM_M, so roll and pitch balance come mostly from shifting load between
         # the feet and along them (forces), not from moments a foot cannot hold
-        a = jac[:, rv].T * self._wscale  # 6 x 12
-        w = np.linalg.lstsq(a, tau[rv], rcond=None)[0] * self._wscale
+        a = jac[:, rv].T * self._wscale  # 6 x 12, full row rank
+        w = a.T @ np.linalg.solve(a @ a.T, tau[rv]) * self._wscale  # least-norm solution
         tau[self.human_v] -= jac[:, self.human_v].T @ w
         self._last_ground_wrench = w
 
     def _constrained(self, held: str | None) -> tuple[np.ndarray, np.ndarray]:
-        """The non-human dofs moved through constraints, and those constraints' rows."""
+        """The non-human dofs moved through constraints (the exoskeleton's followers and the
+        held box), and those constraints' rows: MuJoCo puts the active equality constraints
+        first in the constraint rows, in order, and only couplings and one box's grasp welds
+        are ever active, so the rows are the first ones (checked)."""
         d = self.data
         other = self.exo_follow
-        eqs = list(self.coupling_eq)
+        n_rows = self._coupling_rows
         if held is not None:
             v = self.box_vadr[held]
             other = np.concatenate([other, np.arange(v, v + 6)])
-            eqs += [self.grasp_eq[(held, s)] for s in "lr"]
-        nefc = d.nefc
-        rows = np.nonzero(
-            (d.efc_type[:nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-            & np.isin(d.efc_id[:nefc], eqs)
-        )[0]
+            n_rows += 12
+        rows = self._row_range[:n_rows]
+        if n_rows and not (
+            np.all(d.efc_type[:n_rows] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+            and (n_rows == d.nefc or d.efc_type[n_rows] != mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+        ):
+            raise DivergenceError(f"t={d.time:.3f} s: unexpected equality constraint rows")
         return other, rows
 
     def _follower_dynamics(self, a_full: np.ndarray, held: str | None) -> None:
@@ -772,11 +803,9 @@ class Trial:
         the human with them (contacts and limits of the followers are left to the physics).
         """
         m, d = self.model, self.data
-        other, rows = self._constrained_all(held)
+        other, rows, mask = self._constrained_all(held)
         if other.size == 0:
             return
-        mask = np.zeros(m.nv, dtype=bool)
-        mask[other] = True
         tau_o = np.zeros(m.nv)
         tau_o[other] = d.qfrc_passive[other] - d.qfrc_bias[other]
         for a, dof, gear in self.exo_act:
@@ -798,10 +827,17 @@ class Trial:
         a_full[other] = (minv_tau + minv_jt.T @ f)[other]
 
     def _constrained_all(self, held: str | None) -> tuple[np.ndarray, np.ndarray]:
-        other, rows = self._constrained(held)
-        if self.exo_v.size:
-            other = np.union1d(other, self.exo_v)
-        return other, rows
+        cached = self._followers.get(held)
+        if cached is None:
+            other, _ = self._constrained(held)
+            if self.exo_v.size:
+                other = np.union1d(other, self.exo_v)
+            mask = np.zeros(self.model.nv, dtype=bool)
+            mask[other] = True
+            cached = self._followers[held] = (other, mask)
+        other, mask = cached
+        _, rows = self._constrained(held)
+        return other, rows, mask
 
     def _event(self, ev, t: float, held, grasp_log: list[dict]):
         m, d = self.model, self.data

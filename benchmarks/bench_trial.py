@@ -1,0 +1,87 @@
+"""Closed-loop trial speed: real-time factor, and closed-loop steps/s against raw mj_step.
+
+Both figures come from one run on one model: the 30 s baseline stoop trial (mean subject,
+10 kg, medium assistance with the full controller cascade) is run; then raw ``mj_step`` is
+timed on the same compiled model from the same mid-trial state (controls held). The ratio is
+closed-loop physics steps per second over raw ones.
+"""
+
+from __future__ import annotations
+
+import time
+
+import mujoco
+import numpy as np
+
+
+def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
+    from experiments.run_trial import ControllerDrive, TrialOptions, analyse, make_drive
+    from experiments.trial import Trial, TrialSpec
+    from sim.motion import MotionParams
+
+    cycles = 7 if duration_s >= 30.0 else max(1, int((duration_s - 4.5) / 3.43))
+    spec = TrialSpec(
+        protocol="baseline",
+        condition="medium",
+        payload_kg=10.0,
+        motion=MotionParams(cycles=cycles, duration_s=duration_s),
+    )
+    opts = TrialOptions()
+    t0 = time.perf_counter()
+    ctl, calib = make_drive(spec, opts, spec.seed)
+    trial = Trial(spec, ControllerDrive(ctl))
+    trial.start()
+    setup_s = time.perf_counter() - t0
+    snapshot = None
+    t1 = time.perf_counter()
+    while not trial.done:
+        trial.step()
+        if snapshot is None and trial.time_s >= 0.5 * duration_s:
+            snapshot = (
+                trial.data.qpos.copy(),
+                trial.data.qvel.copy(),
+                trial.data.act.copy(),
+                trial.data.ctrl.copy(),
+                trial.data.qfrc_applied.copy(),
+                trial.data.time,
+            )
+    loop_s = time.perf_counter() - t1
+    result = trial.finish()
+    t2 = time.perf_counter()
+    analyse(result, opts, calib=calib, perception=None, wall0=t0)
+    post_s = time.perf_counter() - t2
+
+    m = trial.model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:], d.qfrc_applied[:], d.time = snapshot
+    # the same active grasp and couplings as in the trial at that time
+    d.eq_active[:] = trial.data.eq_active
+    mujoco.mj_forward(m, d)
+    t3 = time.perf_counter()
+    for _ in range(raw_steps):
+        mujoco.mj_step(m, d)
+    raw_s = time.perf_counter() - t3
+    steps = result.steps
+    closed = steps / loop_s
+    raw = raw_steps / raw_s
+    return {
+        "sim_duration_s": duration_s,
+        "physics_dt_s": spec.physics_dt_s,
+        "closed_loop_steps_per_s": closed,
+        "raw_mj_step_per_s": raw,
+        "closed_loop_over_raw": closed / raw,
+        "realtime_factor_physics": steps * spec.physics_dt_s / loop_s,
+        "realtime_factor_total": steps * spec.physics_dt_s / (setup_s + loop_s + post_s),
+        "setup_s": setup_s,
+        "loop_s": loop_s,
+        "analysis_s": post_s,
+        "frames": int(len(result.log["time_s"])),
+        "static_opt_frames_per_s": float(len(result.log["time_s"]) / max(post_s, 1e-9)),
+        "finite": bool(np.isfinite(d.qpos).all()),
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(run(), indent=2))
