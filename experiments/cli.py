@@ -174,30 +174,67 @@ def _add_campaign(sub) -> None:
     )
     p.add_argument("protocol", choices=("baseline", "validation"))
     p.add_argument("--subjects", type=int, default=12, help="virtual subjects (default 12)")
-    p.add_argument("--workers", type=int, default=None, help="trials at once (default: 1 "
-                   "local; the cluster's CPUs with ray)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local worker processes (spawn) or Ray tasks (pip install exolift[ray])")
-    p.add_argument("--ray-address", default=None,
-                   help="Ray cluster address for --backend ray (default: $RAY_ADDRESS, else a "
-                   "local Ray instance)")
-    p.add_argument("--resume", action="store_true",
-                   help="finish the campaign in --out: skip finished trials, redo the others")
-    p.add_argument("--design", choices=("full", "fractional"), default="full",
-                   help="baseline: all 12 conditions or the paper's 8-condition fractional design")
-    p.add_argument("--perception", choices=("oracle", "vision", "confusion"), default="oracle",
-                   help="payload class source of the adaptive trials (default: oracle)")
-    p.add_argument("--seed", type=int, default=0, help="campaign seed (every trial's seed "
-                   "derives from it, the subject, condition and payload)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="trials at once (default: this machine's CPU count; the cluster's CPUs with ray)",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local worker processes (spawn) or Ray tasks (pip install exolift[ray])",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="Ray cluster address for --backend ray (default: $RAY_ADDRESS, else a "
+        "local Ray instance)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="finish the campaign in --out: skip finished trials, redo the others",
+    )
+    p.add_argument(
+        "--design",
+        choices=("full", "fractional"),
+        default="full",
+        help="baseline: all 12 conditions or the paper's 8-condition fractional design",
+    )
+    p.add_argument(
+        "--perception",
+        choices=("oracle", "vision", "confusion"),
+        default="oracle",
+        help="payload class source of the adaptive trials (default: oracle)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="campaign seed (every trial's seed "
+        "derives from it, the subject, condition and payload)",
+    )
     p.add_argument("--cohort-seed", type=int, default=0, help="seed of the virtual cohort")
-    p.add_argument("--duration-s", type=float, default=None,
-                   help="baseline acquisition length (default 30 s; shorter for demos/tests)")
-    p.add_argument("--cycles", type=int, default=None,
-                   help="baseline lifting cycles (default 7)")
-    p.add_argument("--rounds", type=int, default=None,
-                   help="validation rounds, each box lifted once per round (default 3)")
-    p.add_argument("--no-report", action="store_true",
-                   help="stop after results.parquet (no analysis or report)")
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="baseline acquisition length (default 30 s; shorter for demos/tests)",
+    )
+    p.add_argument("--cycles", type=int, default=None, help="baseline lifting cycles (default 7)")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="validation rounds, each box lifted once per round (default 3)",
+    )
+    p.add_argument(
+        "--no-report",
+        action="store_true",
+        help="stop after results.parquet (no analysis or report)",
+    )
     p.add_argument("--out", type=Path, required=True, help="campaign folder")
     p.set_defaults(func=_run_campaign)
 
@@ -259,8 +296,11 @@ def _add_report(sub) -> None:
         "missing (or always with --rebuild).",
     )
     p.add_argument("dir", type=Path, help="campaign folder")
-    p.add_argument("--rebuild", action="store_true",
-                   help="rebuild results.parquet from the trial folders even if it exists")
+    p.add_argument(
+        "--rebuild",
+        action="store_true",
+        help="rebuild results.parquet from the trial folders even if it exists",
+    )
     p.set_defaults(func=_run_report)
 
 

@@ -1,0 +1,168 @@
+"""Where a campaign's trials run: the executors behind ``exolift campaign --backend``.
+
+A backend only has to run ``fn(*args)`` somewhere and hand back a
+:class:`concurrent.futures.Future`; everything else (the plan, the trial folders, resume,
+``campaign.json``, the results) is shared by :mod:`experiments.campaign`. Backends:
+
+* :class:`LocalBackend` (``--backend local``): a :class:`~concurrent.futures.ProcessPoolExecutor`
+  of ``W`` worker processes started with the *spawn* method (forking after a GL context hangs,
+  and spawn gives every trial a fresh interpreter state on any platform).
+* :class:`RayBackend` (``--backend ray``, the ``ray`` extra): the same function submitted as a
+  Ray remote task (``num_cpus=1``) on a local Ray instance or a cluster (``--ray-address`` or
+  ``RAY_ADDRESS``). Ray is imported only here, only when asked for.
+* :class:`InProcessBackend`: runs each call at once in this process (tests, debugging).
+
+``ships_files``: whether a worker should return its trial folder's files to the driver instead
+of writing them itself. Local workers share the driver's disk and write the folder directly;
+Ray workers may be on other machines, so they return the files' bytes and the driver writes
+the folder (atomically, in the same layout), which makes a shared file system unnecessary.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import os
+from collections.abc import Callable
+from typing import Any
+
+from sim.errors import ExoliftError
+
+BACKENDS = ("local", "ray")
+
+
+class BackendError(ExoliftError):
+    """A backend that cannot start (missing dependency, bad worker count, unreachable cluster)."""
+
+
+class Backend:
+    """An executor of independent calls; use as a context manager."""
+
+    name = "abstract"
+    ships_files = False
+    workers = 1
+
+    def submit(self, fn: Callable, *args: Any) -> cf.Future:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def shutdown(self, cancel: bool = False) -> None:
+        return None
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.shutdown(cancel=exc_type is not None)
+
+
+class InProcessBackend(Backend):
+    """Runs each submitted call immediately in the calling process (no parallelism)."""
+
+    name = "inprocess"
+
+    def __init__(self, workers: int = 1, *, ships_files: bool = False) -> None:
+        self.workers = max(1, int(workers))
+        self.ships_files = ships_files
+
+    def submit(self, fn, *args) -> cf.Future:
+        fut: cf.Future = cf.Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller through the future
+            fut.set_exception(exc)
+        return fut
+
+
+class LocalBackend(Backend):
+    """``workers`` spawned worker processes on this machine."""
+
+    name = "local"
+
+    def __init__(self, workers: int = 1) -> None:
+        if workers < 1:
+            raise BackendError(f"--workers must be at least 1, got {workers}")
+        self.workers = int(workers)
+        self._pool = cf.ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")
+        )
+
+    def submit(self, fn, *args) -> cf.Future:
+        return self._pool.submit(fn, *args)
+
+    def shutdown(self, cancel: bool = False) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=cancel)
+
+
+def import_ray():
+    """``ray``, or a one-line :class:`BackendError` saying how to install it."""
+    try:
+        import ray  # noqa: PLC0415 - optional dependency, imported only when asked for
+    except ImportError as exc:
+        raise BackendError(
+            "the ray backend needs the optional dependency ray; "
+            "install it with: pip install exolift[ray]"
+        ) from exc
+    return ray
+
+
+class RayBackend(Backend):
+    """Ray remote tasks, one CPU each, on ``address`` (``RAY_ADDRESS``; default: local Ray).
+
+    ``workers`` caps the trials in flight at once (default: the cluster's CPU count).
+    """
+
+    name = "ray"
+    ships_files = True
+
+    def __init__(
+        self,
+        workers: int | None = None,
+        *,
+        address: str | None = None,
+        runtime_env: dict | None = None,
+    ) -> None:
+        ray = import_ray()
+        self._ray = ray
+        address = address or os.environ.get("RAY_ADDRESS") or None
+        self._own = not ray.is_initialized()
+        if self._own:
+            kw: dict = {"ignore_reinit_error": True, "log_to_driver": False}
+            if address:
+                kw["address"] = address
+            elif workers:
+                kw["num_cpus"] = int(workers)
+            if runtime_env:
+                kw["runtime_env"] = runtime_env
+            try:
+                ray.init(**kw)
+            except Exception as exc:  # noqa: BLE001 - ray raises many kinds here
+                where = address or "a local instance"
+                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise BackendError(f"could not start or reach Ray at {where}: {msg}") from exc
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.workers = int(workers) if workers else max(1, cpus)
+        self._remote: dict[Callable, Any] = {}
+
+    def submit(self, fn, *args) -> cf.Future:
+        rf = self._remote.get(fn)
+        if rf is None:
+            rf = self._ray.remote(num_cpus=1, max_retries=0)(fn)
+            self._remote[fn] = rf
+        return rf.remote(*args).future()
+
+    def shutdown(self, cancel: bool = False) -> None:
+        if self._own and self._ray.is_initialized():
+            self._ray.shutdown()
+
+
+def make_backend(
+    name: str, workers: int | None = None, *, ray_address: str | None = None
+) -> Backend:
+    """The backend called ``name`` (``local`` or ``ray``)."""
+    if name == "local":
+        return LocalBackend(workers if workers is not None else (os.cpu_count() or 1))
+    if name == "ray":
+        if workers is not None and workers < 1:
+            raise BackendError(f"--workers must be at least 1, got {workers}")
+        return RayBackend(workers, address=ray_address)
+    raise BackendError(f"unknown backend {name!r}; use one of {', '.join(BACKENDS)}")
