@@ -249,8 +249,9 @@ def make_drive(spec: TrialSpec, opts: TrialOptions, model_seed: int):
         return None, None
     if opts.drive == "prescribed":
         return PrescribedHipTorque(opts.prescribed_peak_nm), None
-    rng = np.random.default_rng([spec.seed, 3])
-    peak5, peak15 = calibration_peaks(spec.subject, opts.law, seed=spec.seed)
+    # a subject is calibrated once: its targets and lifts depend on the subject, not the trial
+    rng = np.random.default_rng([spec.motion_seed, 3])
+    peak5, peak15 = calibration_peaks(spec.subject, opts.law, seed=spec.motion_seed)
     frac = MEDIUM_FRACTION_BASELINE if spec.protocol == "baseline" else MEDIUM_FRACTION_VALIDATION
     calib = calibrate_payload_gains(peak5, peak15, rng=rng, medium_fraction=frac)
     gains: PayloadGains = calib.gains

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from dataclasses import dataclass, field
 
 import mujoco
@@ -91,6 +92,9 @@ class TrialSpec:
     box_type: str | None = None  # baseline: the box's type (default: first training type)
     hold_depth: float = 0.5  # "hold" protocol (static hold of a posture, for checks): depth
     human_control_hz: float = 250.0  # rate of the computed-torque update of the human
+    #: seed of the subject's own way of moving and of its calibration (None: from the subject's
+    #: id and body), so a subject lifts alike in all its conditions; ``seed`` drives the noise
+    subject_seed: int | None = None
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -119,6 +123,13 @@ class TrialSpec:
     @property
     def exo(self) -> bool:
         return self.condition != "no_exo"
+
+    @property
+    def motion_seed(self) -> int:
+        if self.subject_seed is not None:
+            return int(self.subject_seed)
+        key = f"{self.subject.id}|{self.subject.height_m:.6f}|{self.subject.mass_kg:.6f}"
+        return zlib.crc32(key.encode())
 
 
 class ExoDrive:
@@ -225,7 +236,7 @@ class Trial:
         spec = self.spec
         catalogue = load_catalogue()
         types, _ = catalogue.split(held_out=False)
-        motion_rng = np.random.default_rng([spec.seed, 1])
+        motion_rng = np.random.default_rng([spec.motion_seed, 1])
         if spec.protocol == "hold":
             type_id = spec.box_type or types[0]
             layout = catalogue.layouts_for(spec.payload_kg, held_out=False)[0]

@@ -235,6 +235,10 @@ class HumanKinematics:
         ]
         ankle_x = self.data.xanchor[self.ankle_l][0]
         self.cop_ahead = float(np.mean([self.data.geom_xpos[g][0] for g in spheres]) - ankle_x)
+        # how far the toes reach ahead of the ankles (the front of the contact spheres)
+        self.toe_ahead = float(
+            max(self.data.geom_xpos[g][0] + m.geom_size[g][0] for g in spheres) - ankle_x
+        )
         self.ranges = {
             j: tuple(math.radians(v) for v in JOINT_RANGES_DEG[base_joint(j)]) for j in self.joints
         }
@@ -289,7 +293,9 @@ class HumanKinematics:
         root = np.array([-sole[0], 0.0, -sole[2]])
         hands = 0.5 * (d.site_xpos[self.grip[0]] + d.site_xpos[self.grip[1]]) + root
         com_w = (self.body_mass[1:, None] * d.xipos[1:]).sum(0) / self.total_mass + root
+        ankle_w = d.xanchor[self.ankle_l][0] + root[0]
         return j, {
+            "ankle_x": float(ankle_w),
             "root": (float(root[0]), float(root[2])),
             "pitch": float(pitch),
             "hands": (float(hands[0]), float(hands[2])),
@@ -385,6 +391,38 @@ def solve_depth(
         else:
             hi = mid
     return 0.5 * (lo + hi)
+
+
+#: Gap kept between the toes and the box's near side (m).
+TOE_CLEARANCE_M = 0.04
+
+
+def reach_for_box(
+    kin: HumanKinematics,
+    style: SubjectStyle,
+    hand_z: float,
+    box_depth_m: float,
+    *,
+    box_mass_kg: float,
+) -> tuple[SubjectStyle, float, dict]:
+    """The style (arm lead) and depth that put the hands at ``hand_z`` over a box whose near
+    side keeps :data:`TOE_CLEARANCE_M` from the toes.
+
+    Hands that would come down on the box's near half (a tall subject's, or a squat's) reach
+    forward instead: the shoulders flex a little more, in 2-degree steps, and the depth is
+    solved again. Returns the style, the depth and the balanced pose's ``info``.
+    """
+    for extra in range(0, 62, 2):
+        st = replace(style, arm_lead_deg=style.arm_lead_deg + extra)
+        depth = solve_depth(kin, st, hand_z, box_mass_kg=box_mass_kg)
+        _, info = kin.pose(posture(kin, st, depth), box_mass_kg=box_mass_kg)
+        toe_x = info["ankle_x"] + kin.toe_ahead
+        if info["hands"][0] >= toe_x + TOE_CLEARANCE_M + 0.5 * box_depth_m:
+            return st, depth, info
+    raise MotionError(
+        "the box cannot be reached without stepping on it in this style; "
+        "use another style or a smaller box"
+    )
 
 
 def check_ranges(kin: HumanKinematics, joints: np.ndarray) -> None:
@@ -632,9 +670,11 @@ def baseline_reference(
     kin = HumanKinematics(subject)
     style = draw_style(params, rng)
     hand_z = _handle_height(box_type)
-    # the balance at the bottom counts the box (the subject anticipates it)
-    depth = solve_depth(kin, style, hand_z, box_mass_kg=box_mass_kg)
-    _, info = kin.pose(posture(kin, style, depth), box_mass_kg=box_mass_kg)
+    # the balance at the bottom counts the box (the subject anticipates it); the box stands
+    # in front of the toes, the hands reach for it
+    style, depth, info = reach_for_box(
+        kin, style, hand_z, box_type.size_m[1], box_mass_kg=box_mass_kg
+    )
     box_x = info["hands"][0]
     beat = params.beat_s
     move = beat * params.motion_fraction * style.timing_scale
@@ -691,6 +731,7 @@ def validation_reference(
     kin = HumanKinematics(subject)
     style = draw_style(params, rng)
     b = _Builder(kin=kin, style=style, params=params)
+    base_style = style
     spec = {name: (bt, mass) for name, bt, mass in boxes}
     drop_y = {name: y for (name, _, _), y in zip(boxes, (0.9, 0.0, -0.9), strict=False)}
     move = params.beat_s * params.motion_fraction * style.timing_scale
@@ -704,8 +745,9 @@ def validation_reference(
         b.stand(params.lead_in_s if round_k == 0 else 0.5)
         for name, xy in round_boxes:
             box_type, mass = spec[name]
-            depth = solve_depth(kin, style, _handle_height(box_type), box_mass_kg=mass)
-            _, info = kin.pose(posture(kin, style, depth), box_mass_kg=mass)
+            b.style, depth, info = reach_for_box(
+                kin, base_style, _handle_height(box_type), box_type.size_m[1], box_mass_kg=mass
+            )
             reach = info["hands"][0]
             x0, y0, _ = b.stance
             goal = np.asarray(xy, dtype=float)

@@ -4,6 +4,7 @@ payload scaling, static optimisation over a trial, contract outputs, determinism
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -296,7 +297,7 @@ def test_trial_outputs_follow_the_contract(lifts, tmp_path):
 # Determinism and divergence
 
 
-def test_same_seed_same_numbers_other_seed_other_motion():
+def test_same_seed_same_numbers_other_seed_other_noise():
     spec = TrialSpec(
         protocol="baseline",
         condition="medium",
@@ -310,16 +311,13 @@ def test_same_seed_same_numbers_other_seed_other_motion():
     for col in ("l5s1_moment_nm", "tau_spring_nm", "theta_est_rad", "act_esl_l", "emg_esl_l"):
         assert np.array_equal(a["timeseries"][col], b["timeseries"][col]), col
     assert a["summary"]["metrics"]["emg"] == b["summary"]["metrics"]["emg"]
-    other = Trial(
-        TrialSpec(
-            protocol="baseline",
-            condition="medium",
-            payload_kg=10.0,
-            subject=SUBJECT,
-            seed=4,
-            motion=MotionParams(cycles=1, duration_s=8.0),
-        )
-    )
+    # another trial seed: the same subject moves the same way, the sensor and EMG noise differ
+    c = run_trial(replace(spec, seed=4), TrialOptions())
+    assert np.array_equal(c["result"].reference.coords, a["result"].reference.coords)
+    assert not np.array_equal(c["timeseries"]["theta_est_rad"], a["timeseries"]["theta_est_rad"])
+    assert c["summary"]["metrics"]["emg"] != a["summary"]["metrics"]["emg"]
+    # another subject seed: another way of moving
+    other = Trial(replace(spec, subject_seed=12345))
     assert not np.array_equal(other.reference.coords, a["result"].reference.coords)
 
 
