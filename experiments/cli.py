@@ -322,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_model(sub)
     _add_trial(sub)
+    from perception.cli import add_parser as _add_perception
+
+    _add_perception(sub)
     _add_bench(sub)
     _add_campaign(sub)
     _add_report(sub)

@@ -1,0 +1,84 @@
+"""Perception cost per frame on one CPU thread: render (RGB + ToF), detect, select, classify.
+
+``run()`` builds the mean subject's validation scene (exoskeleton, the three default boxes),
+renders the hip cameras at the pipeline's resolution, and times each stage over repeated frames
+(median ms); the classifier runs once per lift in the pipeline, timed here per crop.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _median_ms(fn, n: int) -> float:
+    import numpy as np
+
+    fn()
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
+
+
+def run(frames: int = 30, threads: int = 1) -> dict:
+    """Median milliseconds per stage and the frame rate they allow."""
+    import mujoco
+    import numpy as np
+    import torch
+
+    from perception.classifier import geom_features
+    from perception.dataset import crop_square
+    from perception.models import load_models
+    from perception.selection import select
+    from perception.sensors import HipSensors, median_depth_in_box
+    from sim.anthropometry import Subject
+    from sim.scene import build_model
+
+    torch.set_num_threads(threads)
+    model, _ = build_model(Subject(height_m=1.76, mass_kg=72.0))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    out: dict = {"threads": threads, "frames": frames}
+    with HipSensors(model, seed=0) as s:
+        out["rgb_size"] = list(s.rgb_size)
+        out["render_rgb_ms"] = _median_ms(lambda: s.render_rgb(data), frames)
+        out["render_tof_ms"] = _median_ms(
+            lambda: s.tof.apply(s.render_depth_true(data), s.rng), frames
+        )
+        rgb, depth = s.read(data)
+        hi_size = (2 * s.rgb_size[0], 2 * s.rgb_size[1])
+        out["render_crop_frame_ms"] = _median_ms(lambda: s.render_rgb(data, hi_size), 5)
+        det, cls_att = load_models(head="attention")
+        _, cls_cnn = load_models(head="cnn")
+        out["detect_ms"] = _median_ms(lambda: det(rgb), frames)
+        boxes, scores = det(rgb)
+        f = s.rgb_focal_px
+
+        def sel():
+            d = np.array([median_depth_in_box(depth, s.rgb_box_to_tof(b)) for b in boxes])
+            return select(boxes, scores, d, image_width=rgb.shape[1], focal_px=f)
+
+        out["select_ms"] = _median_ms(sel, frames)
+        out["detections"] = int(len(boxes))
+        box = boxes[0] if len(boxes) else np.array([100, 60, 160, 120.0])
+        crop = crop_square(s.render_rgb(data, hi_size), box * 2, 128)
+        g = geom_features([0.4], [0.25], [1.5])
+        out["classify_attention_ms"] = _median_ms(lambda: cls_att.predict(crop[None], g), frames)
+        out["classify_cnn_ms"] = _median_ms(lambda: cls_cnn.predict(crop[None], g), frames)
+    per_frame = out["render_rgb_ms"] + out["render_tof_ms"] + out["detect_ms"] + out["select_ms"]
+    out["frame_ms"] = per_frame
+    out["render_fps"] = 1e3 / (out["render_rgb_ms"] + out["render_tof_ms"])
+    out["pipeline_fps"] = 1e3 / per_frame
+    out["latch_frame_ms"] = per_frame + out["render_crop_frame_ms"] + out["classify_attention_ms"]
+    return out
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(run(), indent=2))

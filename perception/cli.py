@@ -1,0 +1,253 @@
+"""``exolift perception {dataset,train,eval}``: synthetic data, training, evaluation.
+
+The lead wires this in with ``perception.cli.add_parser(subparsers)``. Outputs are written
+atomically (a temporary folder renamed into place when complete).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from sim.errors import ExoliftError  # noqa: E402
+
+__all__ = ["add_parser", "main"]
+
+
+class PerceptionCliError(ExoliftError):
+    """Bad command-line input for ``exolift perception``."""
+
+
+def _positive(kind):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+        return value
+
+    return parse
+
+
+def add_parser(subparsers) -> None:
+    """Add the ``perception`` subcommand (with ``dataset``, ``train``, ``eval``)."""
+    p = subparsers.add_parser(
+        "perception",
+        help="synthetic hip-camera data, detector/classifier training and evaluation",
+        description="Render labelled data, train the box detector and payload classifiers, "
+        "evaluate them on held-out box types and layouts.",
+    )
+    sub = p.add_subparsers(dest="perception_command", required=True, metavar="STEP")
+
+    d = sub.add_parser(
+        "dataset",
+        help="render labelled images (train + held-out test split)",
+        description="Render labelled hip-camera images with exact boxes.",
+    )
+    d.add_argument("--out", type=Path, required=True, help="output folder (replaced atomically)")
+    d.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
+    d.add_argument("--n-train", type=_positive(int), default=1600, help="training views (1600)")
+    d.add_argument("--n-test", type=_positive(int), default=500, help="held-out views (500)")
+    d.add_argument(
+        "--n-train-close",
+        type=_positive(int),
+        default=0,
+        help="extra close-range training views that only add classifier crops (0)",
+    )
+    d.add_argument(
+        "--n-test-close",
+        type=_positive(int),
+        default=0,
+        help="extra close-range held-out views for classifier crops (0)",
+    )
+    d.add_argument("--views-per-scene", type=int, default=16, help="views per random scene (16)")
+    d.add_argument("--workers", type=int, default=2, help="render processes (2)")
+    d.set_defaults(func=_run_dataset)
+
+    t = sub.add_parser(
+        "train",
+        help="train the detector and classifiers on a dataset",
+        description="Train the detector head and both payload heads (frozen "
+        "pretrained backbone), and the from-scratch comparison.",
+    )
+    t.add_argument("--data", type=Path, required=True, help="folder from `perception dataset`")
+    t.add_argument("--out", type=Path, required=True, help="weights folder (replaced atomically)")
+    t.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    t.add_argument("--det-epochs", type=_positive(int), default=30, help="detector epochs (30)")
+    t.add_argument("--cls-epochs", type=_positive(int), default=40, help="classifier epochs (40)")
+    t.add_argument(
+        "--scratch-epochs",
+        type=_positive(int),
+        default=4,
+        help="epochs of the from-scratch comparison networks (4; 0 skips them)",
+    )
+    t.set_defaults(func=_run_train)
+
+    e = sub.add_parser(
+        "eval",
+        help="evaluate weights on a dataset's held-out split",
+        description="AP@0.5 of the detector and accuracy of both classifiers.",
+    )
+    e.add_argument("--data", type=Path, required=True, help="folder from `perception dataset`")
+    e.add_argument("--weights", type=Path, default=None, help="weights (default: shipped)")
+    e.add_argument("--out", type=Path, required=True, help="output folder with metrics.json")
+    e.add_argument(
+        "--seed", type=int, default=0, help="seed (recorded; evaluation is deterministic)"
+    )
+    e.set_defaults(func=_run_eval)
+
+
+def _bar(total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="img", file=sys.stderr, dynamic_ncols=True)
+
+
+def _run_dataset(args) -> int:
+    from experiments.io import atomic_dir
+    from perception.dataset import DatasetConfig, generate
+
+    if args.views_per_scene < 1 or args.workers < 1:
+        raise PerceptionCliError("--views-per-scene and --workers must be >= 1")
+    cfg = DatasetConfig(
+        n_train=args.n_train,
+        n_test=args.n_test,
+        n_train_close=args.n_train_close,
+        n_test_close=args.n_test_close,
+        views_per_scene=args.views_per_scene,
+        seed=args.seed,
+    )
+    total = args.n_train + args.n_test + args.n_train_close + args.n_test_close
+    with _bar(total, "rendering") as bar, atomic_dir(args.out) as tmp:
+        info = generate(cfg, tmp, workers=args.workers, progress=bar.update)
+    for split, s in info["splits"].items():
+        print(
+            f"{split}: {s['frames']} frames, {s['boxes']} labelled boxes, {s['crops']} crops "
+            f"(per class {s['crops_per_class']}), types {', '.join(s['types'])}"
+        )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _run_train(args) -> int:
+    import torch
+
+    from experiments.io import atomic_dir
+    from perception import train as tr
+
+    torch.manual_seed(args.seed)
+    train, test = tr.load_data(args.data)
+    n = len(train["rgb"])
+    with _bar(2 * n + 4 * len(train["crops"]), "training") as bar, atomic_dir(args.out) as tmp:
+        det_head, det_metrics = tr.train_detector(
+            train, seed=args.seed, epochs=args.det_epochs, progress=bar.update
+        )
+        heads, cls_metrics = tr.train_classifiers(
+            train,
+            test,
+            seed=args.seed,
+            epochs=args.cls_epochs,
+            scratch_epochs=args.scratch_epochs,
+            scratch=args.scratch_epochs > 0,
+            progress=bar.update,
+        )
+        from perception.backbones import load_backbone
+
+        det_test = tr.evaluate_detector(
+            load_backbone(upto="s16").eval(), det_head, test["rgb"], test["labels"]
+        )
+        metrics = {
+            "seed": args.seed,
+            "detector": {**det_metrics, "test_held_out": det_test},
+            "classifiers": cls_metrics,
+            "dataset": json.loads((Path(args.data) / "dataset.json").read_text()),
+        }
+        tr.save_weights(tmp, det_head, heads)
+        cmd = (
+            "exolift perception train " + " ".join(shlex.quote(a) for a in sys.argv[3:])
+            if sys.argv[1:3] == ["perception", "train"]
+            else "exolift perception train "
+            + f"--data {args.data} --out {args.out} --seed {args.seed} --det-epochs {args.det_epochs} "
+            f"--cls-epochs {args.cls_epochs} --scratch-epochs {args.scratch_epochs}"
+        )
+        tr.write_manifest(tmp, cmd, metrics)
+    _print_metrics(metrics)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _run_eval(args) -> int:
+    import torch
+
+    from experiments.io import atomic_dir
+    from perception import dataset as ds
+    from perception import train as tr
+    from perception.classifier import HEADS
+    from perception.models import load_models
+
+    torch.manual_seed(args.seed)
+    test = ds.load(args.data, "test")
+    out = {"seed": args.seed, "weights": str(args.weights or "shipped"), "classifiers": {}}
+    with atomic_dir(args.out) as tmp:
+        for head in HEADS:
+            det, cls = load_models(args.weights, head=head)
+            if "detector" not in out:
+                out["detector"] = tr.evaluate_detector(
+                    det.backbone, det.head, test["rgb"], test["labels"]
+                )
+            crops, geom, y = tr._crop_arrays(test)
+            with torch.no_grad():
+                logits = torch.cat(
+                    [
+                        cls(tr.crops_to_input(crops[i : i + 64]), geom[i : i + 64])
+                        for i in range(0, len(crops), 64)
+                    ]
+                )
+            out["classifiers"][head] = tr._accuracy(logits, y, test["crop_meta"])
+        (tmp / "metrics.json").write_text(json.dumps(out, indent=2))
+    d = out["detector"]
+    print(f"detector AP@0.5 held out: {d['ap50_all']:.3f} (in ToF range {d['ap50_in_range']:.3f})")
+    for head, m in out["classifiers"].items():
+        print(f"classifier {head}: held-out accuracy {m['accuracy']:.3f} (n={m['n']})")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _print_metrics(m: dict) -> None:
+    d = m["detector"]
+    print(
+        f"detector AP@0.5: val (in-distribution) {d['val']['ap50_all']:.3f}, "
+        f"held out {d['test_held_out']['ap50_all']:.3f} "
+        f"(in ToF range {d['test_held_out']['ap50_in_range']:.3f})"
+    )
+    for k, v in m["classifiers"].items():
+        if isinstance(v, dict) and "test_held_out" in v:
+            print(
+                f"classifier {k}: val {v['val_in_distribution']['accuracy']:.3f}, "
+                f"held out {v['test_held_out']['accuracy']:.3f}"
+            )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m perception.cli perception ...``) until the lead wires it."""
+    parser = argparse.ArgumentParser(prog="exolift")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ExoliftError as exc:
+        print(f"exolift: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,123 @@
+"""The shipped weights: checksums, accuracy floors on freshly rendered held-out data, the
+vision pipeline end to end, determinism, and the command line."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from perception.dataset import DatasetConfig, _rig_quat, render_split, rig_spec  # noqa: E402
+from perception.detector import average_precision  # noqa: E402
+from perception.models import load_models  # noqa: E402
+from perception.pipeline import VisionPipeline, default_weights_dir  # noqa: E402
+from sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
+
+# Floors stated in docs/perception.md, set below the figures measured on the full held-out
+# split so that a small fresh sample passes reliably.
+# Measured on this fixture (seed 12345): AP50 0.730, CNN-head accuracy 0.444 on 36 crops.
+AP50_FLOOR = 0.60
+CLASSIFIER_FLOOR = 0.40  # chance is 1/3; held-out classification is barely above it
+
+
+@pytest.fixture(scope="module")
+def heldout():
+    cfg = DatasetConfig(
+        n_train=0, n_test=32, views_per_scene=8, n_train_close=0, n_test_close=24, seed=12345
+    )
+    return render_split(cfg, "test", 32)
+
+
+def test_shipped_weights_match_their_checksums():
+    folder = default_weights_dir()
+    lines = (folder / "SHA256SUMS").read_text().split("\n")
+    sums = dict(reversed(line.split("  ")) for line in lines if line.strip())
+    assert set(sums) == {"detector_head.pt", "classifier_cnn.pt", "classifier_attention.pt"}
+    for name, digest in sums.items():
+        assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest
+    assert (folder / "COMMAND.txt").read_text().startswith("exolift perception train")
+
+
+@pytest.mark.slow
+def test_shipped_detector_meets_ap_floor_on_fresh_heldout(heldout):
+    torch.set_num_threads(2)
+    det, _ = load_models()
+    dets = [det(f) for f in heldout["frames"]]
+    gts = [np.array([b["bbox"] for b in lab["boxes"]]).reshape(-1, 4) for lab in heldout["labels"]]
+    ign = [
+        np.array(
+            [not (np.isfinite(b["depth_m"]) and b["depth_m"] <= 4.0) for b in lab["boxes"]], bool
+        )
+        for lab in heldout["labels"]
+    ]
+    ap = average_precision(dets, gts, ignore=ign)
+    print(f"held-out AP50 in range {ap:.3f}")
+    assert ap >= AP50_FLOOR, ap
+
+
+@pytest.mark.slow
+def test_shipped_classifier_beats_chance_on_fresh_heldout(heldout):
+    from perception.classifier import geom_features
+
+    _, cls = load_models(head="cnn")
+    meta = heldout["crop_meta"]
+    assert len(meta) >= 20
+    g = geom_features(
+        [m["width_m"] for m in meta], [m["height_m"] for m in meta], [m["depth_m"] for m in meta]
+    )
+    pred = cls.predict(heldout["crops"], g).argmax(1)
+    acc = float(np.mean(pred == np.array([m["payload_class"] for m in meta])))
+    print(f"held-out classifier accuracy {acc:.3f} on {len(meta)} crops")
+    assert acc >= CLASSIFIER_FLOOR, acc
+
+
+def test_rendering_is_deterministic_with_a_seed():
+    cfg = DatasetConfig(n_train=4, n_test=0, views_per_scene=4, n_train_close=0, seed=9)
+    a = render_split(cfg, "train", 4)
+    b = render_split(cfg, "train", 4)
+    np.testing.assert_array_equal(a["frames"], b["frames"])
+    np.testing.assert_array_equal(a["depth_q"], b["depth_q"])
+    assert a["labels"] == b["labels"]
+
+
+def test_vision_pipeline_decides_on_the_box_ahead():
+    cat = load_catalogue()
+    types, layouts = cat.split(held_out=True)
+    place = BoxPlacement("h", "clear_wide_60l", cat.layouts_for(15.0, held_out=True)[0], (1.6, 0.0))
+    model = rig_spec(boxes=[place]).compile()
+    data = mujoco.MjData(model)
+    data.mocap_pos[0] = (0.0, 0.0, 0.9)
+    data.mocap_quat[0] = _rig_quat(0.0, math.radians(5), 0.0)
+    mujoco.mj_forward(model, data)
+    with VisionPipeline(model, latency_s=0.1, seed=0) as p:
+        classes = [
+            p.update(k * 0.01, data, target_box="box_h", box_released=False) for k in range(31)
+        ]
+        assert p.last_frame is not None and p.last_frame["rgb"].shape == (180, 320, 3)
+    assert p.frames_processed == 1  # latched on the first frame
+    assert classes[9] == -1 and classes[10] >= 0  # arrives after exactly 100 ms
+    d = p.decisions[0]
+    assert d["seen_box"] == "box_h" and d["true_class"] == 2
+    assert set(d) >= {"box_id", "true_class", "predicted_class", "decided_at_s"}
+
+
+def test_cli_help_and_bad_input(tmp_path, capsys):
+    from perception.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["perception", "train", "--help"])
+    assert exc.value.code == 0
+    assert (
+        main(["perception", "eval", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "exolift: error:" in err and "perception dataset" in err
+    assert not (tmp_path / "o").exists()
