@@ -23,7 +23,7 @@ test-all: $(STAMP)
 	$(BIN)/pytest -q -m ''
 
 demo: $(STAMP)
-	$(BIN)/exolift model --height-m 1.76 --mass-kg 72 --out runs/demo
+	$(BIN)/exolift demo --out runs/demo
 
 bench: $(STAMP)
 	$(BIN)/exolift bench --out runs/bench.json

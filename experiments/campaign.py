@@ -234,6 +234,28 @@ def default_trial_fn(spec, opts):
     return run_trial(spec, opts)
 
 
+def task_spec(task: dict, design: dict):
+    """The :class:`TrialSpec` and :class:`TrialOptions` of a planned trial."""
+    from experiments.cohort import virtual_subject
+    from experiments.run_trial import TrialOptions
+    from experiments.trial import TrialSpec
+
+    d = CampaignDesign.from_dict(design)
+    motion = d.motion()
+    opts = TrialOptions(perception=d.perception, motion=motion)
+    spec = TrialSpec(
+        protocol=d.protocol,
+        condition=task["condition"],
+        payload_kg=10.0 if task["payload_kg"] is None else float(task["payload_kg"]),
+        subject=virtual_subject(task["subject"], cohort_seed=d.cohort_seed),
+        seed=int(task["seed"]),
+        motion=motion,
+        physics_dt_s=opts.physics_dt_s,
+        log_hz=opts.log_hz,
+    )
+    return spec, opts
+
+
 def execute_trial(
     task: dict, design: dict, trials_dir: str | None, trial_fn: Callable | None = None
 ) -> dict:
@@ -247,23 +269,9 @@ def execute_trial(
     t0 = time.perf_counter()
     tid = task["trial_id"]
     try:
-        from experiments.cohort import virtual_subject
-        from experiments.run_trial import TrialOptions, write_trial
-        from experiments.trial import TrialSpec
+        from experiments.run_trial import write_trial
 
-        d = CampaignDesign.from_dict(design)
-        motion = d.motion()
-        opts = TrialOptions(perception=d.perception, motion=motion)
-        spec = TrialSpec(
-            protocol=d.protocol,
-            condition=task["condition"],
-            payload_kg=10.0 if task["payload_kg"] is None else float(task["payload_kg"]),
-            subject=virtual_subject(task["subject"], cohort_seed=d.cohort_seed),
-            seed=int(task["seed"]),
-            motion=motion,
-            physics_dt_s=opts.physics_dt_s,
-            log_hz=opts.log_hz,
-        )
+        spec, opts = task_spec(task, design)
         run = (trial_fn or default_trial_fn)(spec, opts)
         files = None
         if trials_dir is not None:

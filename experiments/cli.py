@@ -150,6 +150,52 @@ def _extras(opts):
     return write
 
 
+def _add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the main job: a small validation campaign with report, figures and a video",
+        description="Two virtual subjects walk to three boxes (5/10/15 kg) and lift each: no "
+        "exoskeleton vs static vs adaptive assistance driven by the rendered hip camera; "
+        "report, figures, statistics and one trial video. A few minutes on 2 cores.",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder")
+    p.add_argument("--subjects", type=int, default=2, help="virtual subjects (default 2)")
+    p.add_argument("--rounds", type=int, default=1, help="rounds of the protocol (default 1)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default 2)")
+    p.add_argument("--perception", choices=("vision", "oracle", "confusion"), default="vision")
+    p.add_argument("--no-video", action="store_true", help="skip the trial video")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted demo")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from experiments.demo import run_demo
+
+    info = run_demo(
+        args.out,
+        subjects=args.subjects,
+        rounds=args.rounds,
+        workers=args.workers,
+        perception=args.perception,
+        video=not args.no_video,
+        resume=args.resume,
+    )
+    tr = info["trials"]
+    print(
+        f"demo: {tr['done'] + tr['skipped']} of {tr['total']} trials in "
+        f"{info['wall_s']['total']:.0f} s"
+    )
+    for what, where in info["made"].items():
+        print(f"  {what:9s} {where}")
+    if info["analysis_error"]:
+        print(f"exolift: error: analysis: {info['analysis_error']}", file=sys.stderr)
+    if tr["failed"]:
+        for tid, err in info["failures"].items():
+            print(f"  failed {tid}: {err}", file=sys.stderr)
+        return 1
+    return 0 if not info["analysis_error"] else 1
+
+
 def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="run the performance benchmarks (see benchmarks/)")
     p.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
@@ -320,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="A MuJoCo testbed for active back-support exoskeletons.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_demo(sub)
     _add_model(sub)
     _add_trial(sub)
     from perception.cli import add_parser as _add_perception

@@ -163,6 +163,7 @@ class ControllerDrive(ExoDrive):
         self.ctl = controller
         self.perception = perception
         self._class = -1
+        self._after_release = False
 
     def bind(self, model, data, trial) -> None:
         super().bind(model, data, trial)
@@ -172,11 +173,17 @@ class ControllerDrive(ExoDrive):
     def control(self, t: float) -> None:
         if self.perception is not None:
             target = self.trial.reference.target_at(t)
+            # the box is put down: the latch ends, and stays off until the subject heads for
+            # the next box (it must not latch on the box it just put down)
+            if self.trial.just_released:
+                self._after_release = True
+            elif target is not None:
+                self._after_release = False
             k = self.perception.update(
                 t,
                 self.data,
                 target_box=None if target is None else f"box_{target}",
-                box_released=self.trial.just_released,
+                box_released=self._after_release,
             )
             if k != self._class:
                 self._class = k
