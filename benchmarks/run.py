@@ -8,6 +8,15 @@ from pathlib import Path
 
 from benchmarks import bench_physics, bench_static_opt
 
+#: The further benchmarks, each ``run() -> dict``; printed as they come.
+EXTRA = (
+    ("trial", "benchmarks.bench_trial", "closed-loop 30 s baseline trial vs raw mj_step"),
+    ("controllers", "benchmarks.bench_controllers", "controller cascade step cost"),
+    ("perception", "benchmarks.bench_perception", "hip camera rendering and inference"),
+    ("video", "benchmarks.bench_video", "trial video frames per second"),
+    ("gym", "benchmarks.bench_gym", "Gymnasium Lift-v0 steps per second"),
+)
+
 
 def main(*, out: Path | None = None) -> int:
     results = {
@@ -32,6 +41,15 @@ def main(*, out: Path | None = None) -> int:
         f"static optimisation ({so['joints']} joints, {so['muscles']} muscles): "
         f"{so['frames_per_s']:.0f} frames/s, {so['converged_fraction']:.1%} converged"
     )
+    import importlib
+
+    for key, module, what in EXTRA:
+        r = importlib.import_module(module).run()
+        results[key] = r
+        print(f"{what}:")
+        for k, v in r.items():
+            if isinstance(v, int | float):
+                print(f"  {k:34s} {v:12.4g}")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=2))
