@@ -623,10 +623,11 @@ def _window_mask(t: np.ndarray, cycles: list[dict]) -> np.ndarray:
 
 
 def interaction_measures(ts, summary: dict, mask: np.ndarray) -> dict[str, float]:
-    """The response model's measures, *estimated* from the delivered hip torque and tracking.
+    """The response model's measures over ``mask`` (the lifting cycles).
 
-    The trial does not log the strap constraint forces, so: cuff force = |hip torque| / cuff
-    lever, frame force = |hip torque| / pad lever, pressure = force / contact area,
+    Strap forces are the trial's logged coupling-constraint forces (``cuff_force_l/r_n``,
+    ``chest_force_n``; older trial folders without them fall back to |hip torque| / lever);
+    pressure = force / contact area,
     interaction power = hip torque x (-trunk flexion rate) (negative while the human flexes
     against the assistance), misalignment 0 (the default exoskeleton fit), motion deviation =
     RMS tracking error. All over ``mask`` (the lifting cycles).
@@ -639,8 +640,14 @@ def interaction_measures(ts, summary: dict, mask: np.ndarray) -> dict[str, float
     tau = np.where(np.isfinite(tau), tau, 0.0)
     th = ts["trunk_flexion_rad"].to_numpy(float)
     dth = np.gradient(th, t) if len(t) > 1 else np.zeros_like(th)
-    cuff = np.abs(tau) / (CUFF_LEVER_PER_HEIGHT * h)
-    frame = np.abs(tau) / (FRAME_LEVER_PER_HEIGHT * h)
+    if "cuff_force_l_n" in ts and "chest_force_n" in ts:
+        cuff = np.maximum(
+            ts["cuff_force_l_n"].to_numpy(float), ts["cuff_force_r_n"].to_numpy(float)
+        )
+        frame = ts["chest_force_n"].to_numpy(float)
+    else:
+        cuff = np.abs(tau) / (CUFF_LEVER_PER_HEIGHT * h)
+        frame = np.abs(tau) / (FRAME_LEVER_PER_HEIGHT * h)
     power = tau * (-dth)
     pw = power[mask]
     tot = float(np.sum(np.abs(pw)))
@@ -652,7 +659,7 @@ def interaction_measures(ts, summary: dict, mask: np.ndarray) -> dict[str, float
         "frame_force_peak_n": float(frame[mask].max()),
         "frame_force_mean_n": float(frame[mask].mean()),
         "pressure_peak_kpa": float(
-            max(cuff[mask].max() / 2 / CUFF_AREA_M2, frame[mask].max() / PAD_AREA_M2) / 1000.0
+            max(cuff[mask].max() / CUFF_AREA_M2, frame[mask].max() / PAD_AREA_M2) / 1000.0
         ),
         "hip_misalignment_m": 0.0,
         "negative_power_fraction": neg / tot if tot > 0 else 0.0,

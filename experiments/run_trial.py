@@ -347,6 +347,8 @@ def analyse(result: TrialResult, opts: TrialOptions, *, calib, perception, wall0
         ts[k] = log[k]
     for k in ("exo_l5s1_moment_nm", "exo_hip_moment_l_nm", "exo_hip_moment_r_nm"):
         ts[k] = log[k]
+    for k in ("belt_force_n", "chest_force_n", "cuff_force_l_n", "cuff_force_r_n"):
+        ts[k] = log[k]
     ts["box_in_hands_kg"] = log["box_in_hands_kg"]
     ts["hand_load_n"] = log["hand_load_n"]
     ts["payload_class_est"] = log["payload_class_est"].astype(np.int8)

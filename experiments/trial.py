@@ -401,6 +401,17 @@ class Trial:
             6 if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD else 3 for i in self.coupling_eq
         )
         self._row_range = np.arange(self._coupling_rows + 12)
+        keys = {
+            "coupling_belt": "belt_force_n",
+            "coupling_chest": "chest_force_n",
+            "coupling_cuff_l": "cuff_force_l_n",
+            "coupling_cuff_r": "cuff_force_r_n",
+        }
+        self._coupling_force_rows = []
+        r0 = 0
+        for i in self.coupling_eq:
+            self._coupling_force_rows.append((keys[m.equality(i).name], r0))
+            r0 += 6 if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD else 3
         self._followers: dict = {}
         self._wscale = np.tile(np.r_[np.ones(3), np.full(3, SOLE_MOMENT_ARM_M)], 2)
 
@@ -524,6 +535,10 @@ class Trial:
         "residual_moment_nm",
         "reserve_saturated",
         "payload_class_est",
+        "belt_force_n",
+        "chest_force_n",
+        "cuff_force_l_n",
+        "cuff_force_r_n",
     )
 
     def run(self, *, preroll_s: float = 0.5, progress=None) -> TrialResult:
@@ -914,6 +929,11 @@ class Trial:
             log["exo_hip_torque_nm"][i] = float(
                 sum(d.qfrc_actuator[v] + d.qfrc_passive[v] for v in hip_exo)
             )
+        if self.coupling_eq:
+            # strap forces: the translational rows of each coupling (world x, y, z components)
+            f = d.efc_force
+            for key, r0 in self._coupling_force_rows:
+                log[key][i] = float(np.linalg.norm(f[r0 : r0 + 3]))
         log["box_in_hands_kg"][i] = self.box_mass[held] if held else 0.0
         log["hand_load_n"][i] = self._hand_load(held)
         log["lift_phase"][i] = phase
