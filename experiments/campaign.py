@@ -83,6 +83,7 @@ class CampaignDesign:
     duration_s: float | None = None  # baseline acquisition (None: MotionParams default, 30 s)
     cycles: int | None = None  # baseline lifting cycles (None: 7)
     rounds: int | None = None  # validation rounds (None: 3)
+    held_out_boxes: bool = False  # validation boxes of the held-out types and layouts
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -242,7 +243,7 @@ def task_spec(task: dict, design: dict):
 
     d = CampaignDesign.from_dict(design)
     motion = d.motion()
-    opts = TrialOptions(perception=d.perception, motion=motion)
+    opts = TrialOptions(perception=d.perception, motion=motion, held_out_boxes=d.held_out_boxes)
     spec = TrialSpec(
         protocol=d.protocol,
         condition=task["condition"],
@@ -252,6 +253,7 @@ def task_spec(task: dict, design: dict):
         motion=motion,
         physics_dt_s=opts.physics_dt_s,
         log_hz=opts.log_hz,
+        held_out_boxes=d.held_out_boxes,
     )
     return spec, opts
 

@@ -122,6 +122,7 @@ def _run_trial(args) -> int:
         motion=opts.motion,
         physics_dt_s=opts.physics_dt_s,
         log_hz=opts.log_hz,
+        held_out_boxes=opts.held_out_boxes,
     )
     with Progress(f"trial {args.protocol}/{args.condition}") as bar:
         run = run_trial(spec, opts, progress=bar.update)
@@ -277,6 +278,11 @@ def _add_campaign(sub) -> None:
         help="validation rounds, each box lifted once per round (default 3)",
     )
     p.add_argument(
+        "--held-out-boxes",
+        action="store_true",
+        help="validation boxes of the types and layouts the vision models never trained on",
+    )
+    p.add_argument(
         "--no-report",
         action="store_true",
         help="stop after results.parquet (no analysis or report)",
@@ -299,6 +305,7 @@ def _run_campaign(args) -> int:
         duration_s=args.duration_s,
         cycles=args.cycles,
         rounds=args.rounds,
+        held_out_boxes=args.held_out_boxes,
     )
     workers = args.workers
     if workers is not None and workers < 1:

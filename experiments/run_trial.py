@@ -78,6 +78,7 @@ class TrialOptions:
     log_hz: float = 200.0
     video: bool = False
     rerun: bool = False
+    held_out_boxes: bool = False  # validation: boxes of the held-out types and layouts
     video_fps: float = 30.0
     video_size: tuple[int, int] = (640, 480)
 

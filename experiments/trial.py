@@ -95,6 +95,8 @@ class TrialSpec:
     #: seed of the subject's own way of moving and of its calibration (None: from the subject's
     #: id and body), so a subject lifts alike in all its conditions; ``seed`` drives the noise
     subject_seed: int | None = None
+    #: validation boxes of the held-out types and layouts (never seen by the vision models)
+    held_out_boxes: bool = False
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -266,9 +268,10 @@ class Trial:
             placements = (BoxPlacement("b0", type_id, layout, place["pos_xy"], place["yaw_rad"]),)
         else:
             layouts = []
+            vtypes = catalogue.split(held_out=True)[0] if spec.held_out_boxes else types
             for k, payload in enumerate(PAYLOADS_KG):
-                pool = catalogue.layouts_for(payload, held_out=False)
-                layouts.append((f"b{k}", types[k % len(types)], pool[0]))
+                pool = catalogue.layouts_for(payload, held_out=spec.held_out_boxes)
+                layouts.append((f"b{k}", vtypes[k % len(vtypes)], pool[0]))
             slots = [(2.5, 0.8), (2.5, 0.0), (2.5, -0.8)]
             rounds = []
             for _ in range(spec.motion.rounds):

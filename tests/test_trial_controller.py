@@ -123,3 +123,23 @@ def test_adaptive_with_oracle_sets_the_class_before_each_lift():
         level = ("light", "medium", "heavy")[dec["true_class"]]
         assert ts["k_pyl"][i] == pytest.approx(gains[level])
         assert ts["payload_class_est"][i] == dec["true_class"]
+
+
+def test_strong_assistance_unloads_hips_and_back_by_the_delivered_torque(levels):
+    """Same subject, same motion: what the human's own hip and L5/S1 extensors no longer
+    produce is what the exoskeleton delivers to those joints (less what carrying its own
+    4.75 kg costs), over the lift."""
+    none = _run("no_exo", 10.0)
+    ts0, ts1 = none["timeseries"], levels["strong"]["timeseries"]
+    lift = ts1["lift_phase"] == PHASES["lift"]
+    hips0 = ts0["hip_moment_l_nm"] + ts0["hip_moment_r_nm"]
+    hips1 = ts1["hip_moment_l_nm"] + ts1["hip_moment_r_nm"]
+    exo_hips = ts1["exo_hip_moment_l_nm"] + ts1["exo_hip_moment_r_nm"]
+    drop = (hips0 - hips1)[lift].mean()
+    assert exo_hips[lift].mean() > 5.0
+    assert drop == pytest.approx(exo_hips[lift].mean(), rel=0.35)
+    # the device's hip torque reaches the human's hips nearly whole
+    assert exo_hips[lift].mean() == pytest.approx(ts1["exo_hip_torque_nm"][lift].mean(), rel=0.35)
+    drop_l5 = (ts0["l5s1_moment_nm"] - ts1["l5s1_moment_nm"])[lift].mean()
+    assert drop_l5 > 0.0
+    assert drop_l5 == pytest.approx(ts1["exo_l5s1_moment_nm"][lift].mean(), rel=0.5)
