@@ -187,24 +187,41 @@ def _log_geometry(rec, rr, mujoco, model) -> None:
                 ells.append((size.copy(), pos, quat, color))
         path = body_entity(model.body(b).name) + "/geoms"
         if boxes:
-            rec.log(path + "/boxes", rr.Boxes3D(
-                half_sizes=[x[0] for x in boxes], centers=[x[1] for x in boxes],
-                quaternions=_xyzw(np.array([x[2] for x in boxes])),
-                colors=[x[3] for x in boxes], fill_mode="solid",
-            ), static=True)
+            rec.log(
+                path + "/boxes",
+                rr.Boxes3D(
+                    half_sizes=[x[0] for x in boxes],
+                    centers=[x[1] for x in boxes],
+                    quaternions=_xyzw(np.array([x[2] for x in boxes])),
+                    colors=[x[3] for x in boxes],
+                    fill_mode="solid",
+                ),
+                static=True,
+            )
         if caps:
-            rec.log(path + "/capsules", rr.Capsules3D(
-                lengths=[x[0] for x in caps], radii=[x[1] for x in caps],
-                translations=[x[2] for x in caps],
-                quaternions=_xyzw(np.array([x[3] for x in caps])),
-                colors=[x[4] for x in caps],
-            ), static=True)
+            rec.log(
+                path + "/capsules",
+                rr.Capsules3D(
+                    lengths=[x[0] for x in caps],
+                    radii=[x[1] for x in caps],
+                    translations=[x[2] for x in caps],
+                    quaternions=_xyzw(np.array([x[3] for x in caps])),
+                    colors=[x[4] for x in caps],
+                ),
+                static=True,
+            )
         if ells:
-            rec.log(path + "/ellipsoids", rr.Ellipsoids3D(
-                half_sizes=[x[0] for x in ells], centers=[x[1] for x in ells],
-                quaternions=_xyzw(np.array([x[2] for x in ells])),
-                colors=[x[3] for x in ells], fill_mode="solid",
-            ), static=True)
+            rec.log(
+                path + "/ellipsoids",
+                rr.Ellipsoids3D(
+                    half_sizes=[x[0] for x in ells],
+                    centers=[x[1] for x in ells],
+                    quaternions=_xyzw(np.array([x[2] for x in ells])),
+                    colors=[x[3] for x in ells],
+                    fill_mode="solid",
+                ),
+                static=True,
+            )
 
 
 def record_payload(payload: dict) -> dict:
@@ -233,7 +250,8 @@ def record_payload(payload: dict) -> dict:
     pose_time = [rr.TimeColumn(TIMELINE, duration=pt)]
     for b in range(1, model.nbody):
         rec.send_columns(
-            body_entity(model.body(b).name), indexes=pose_time,
+            body_entity(model.body(b).name),
+            indexes=pose_time,
             columns=rr.Transform3D.columns(translation=xpos[:, b], quaternion=_xyzw(xquat[:, b])),
         )
     parents = [b for b in range(1, model.nbody) if model.body_parentid[b] > 0]
@@ -251,8 +269,11 @@ def record_payload(payload: dict) -> dict:
         if col.startswith(("act_", "emg_")):
             t, arr = t[::step], arr[::step]
         ok = np.isfinite(arr)
-        rec.send_columns(entity_for_column(col), indexes=[rr.TimeColumn(TIMELINE, duration=t[ok])],
-                         columns=rr.Scalars.columns(scalars=arr[ok]))
+        rec.send_columns(
+            entity_for_column(col),
+            indexes=[rr.TimeColumn(TIMELINE, duration=t[ok])],
+            columns=rr.Scalars.columns(scalars=arr[ok]),
+        )
 
     # events
     for c in payload["cycles"]:
@@ -260,9 +281,14 @@ def record_payload(payload: dict) -> dict:
         rec.log("events", rr.TextLog(f"lift onset (box {c['box']})", level="INFO"))
     for d in payload["decisions"]:
         rec.set_time(TIMELINE, duration=d["decided_at_s"])
-        rec.log("events", rr.TextLog(
-            f"perception: {d['box']} -> {CLASS_NAMES[d['predicted_class']]} "
-            f"(true {CLASS_NAMES[d['true_class']]})", level="INFO"))
+        rec.log(
+            "events",
+            rr.TextLog(
+                f"perception: {d['box']} -> {CLASS_NAMES[d['predicted_class']]} "
+                f"(true {CLASS_NAMES[d['true_class']]})",
+                level="INFO",
+            ),
+        )
 
     # hip camera frames
     frames = 0
@@ -273,25 +299,49 @@ def record_payload(payload: dict) -> dict:
         with HipView(model, detections=payload["detections"], seed=payload["seed"]) as hip:
             w, h = hip.rgb_size
             s = hip.sensors
-            rec.log("world/hip_rgb", rr.Pinhole(
-                focal_length=s.rgb_focal_px, width=w, height=h, camera_xyz=rr.ViewCoordinates.RUB,
-                image_plane_distance=0.3), static=True)
-            rec.log("world/hip_tof", rr.Pinhole(
-                focal_length=s.tof_focal_px, width=TOF_SIZE[0], height=TOF_SIZE[1],
-                camera_xyz=rr.ViewCoordinates.RUB, image_plane_distance=0.3), static=True)
+            rec.log(
+                "world/hip_rgb",
+                rr.Pinhole(
+                    focal_length=s.rgb_focal_px,
+                    width=w,
+                    height=h,
+                    camera_xyz=rr.ViewCoordinates.RUB,
+                    image_plane_distance=0.3,
+                ),
+                static=True,
+            )
+            rec.log(
+                "world/hip_tof",
+                rr.Pinhole(
+                    focal_length=s.tof_focal_px,
+                    width=TOF_SIZE[0],
+                    height=TOF_SIZE[1],
+                    camera_xyz=rr.ViewCoordinates.RUB,
+                    image_plane_distance=0.3,
+                ),
+                static=True,
+            )
             for k, t in enumerate(payload["image_times_s"]):
                 _set_state(model, data, payload["image_qpos"][k])
                 rec.set_time(TIMELINE, duration=float(t))
                 for ent, cam in (("world/hip_rgb", s.rgb_cam), ("world/hip_tof", s.tof_cam)):
-                    rec.log(ent, rr.Transform3D(
-                        translation=data.cam_xpos[cam], mat3x3=data.cam_xmat[cam].reshape(3, 3)))
+                    rec.log(
+                        ent,
+                        rr.Transform3D(
+                            translation=data.cam_xpos[cam], mat3x3=data.cam_xmat[cam].reshape(3, 3)
+                        ),
+                    )
                 rgb = hip.rgb(data)
                 depth = hip.depth(data)
-                rec.log("world/hip_rgb/image",
-                        rr.Image(rgb).compress(jpeg_quality=payload["jpeg_quality"]))
+                rec.log(
+                    "world/hip_rgb/image",
+                    rr.Image(rgb).compress(jpeg_quality=payload["jpeg_quality"]),
+                )
                 ok, png = cv2.imencode(".png", np.rint(depth * 1000.0).astype(np.uint16))
-                rec.log("world/hip_tof/depth", rr.EncodedDepthImage(
-                    blob=png.tobytes(), media_type="image/png", meter=1000.0))
+                rec.log(
+                    "world/hip_tof/depth",
+                    rr.EncodedDepthImage(blob=png.tobytes(), media_type="image/png", meter=1000.0),
+                )
                 if payload["detections"] != "none":
                     det = hip.detect(data, rgb, depth)
                     cls = int(payload["image_class"][k])
@@ -315,8 +365,10 @@ def _boxes2d(rr, det, dec):
     for i, _b in enumerate(det.boxes):
         name = det.names[i] if i < len(det.names) else None
         if dec is not None and name == dec["box"]:
-            labels.append(f"{name}: {CLASS_NAMES[dec['predicted_class']]}"
-                          f" (true {CLASS_NAMES[dec['true_class']]})")
+            labels.append(
+                f"{name}: {CLASS_NAMES[dec['predicted_class']]}"
+                f" (true {CLASS_NAMES[dec['true_class']]})"
+            )
             colors.append(CLASS_COLORS[dec["predicted_class"]])
         elif i == det.selected:
             trig = " trigger" if det.trigger else ""
@@ -325,5 +377,9 @@ def _boxes2d(rr, det, dec):
         else:
             labels.append(f"{name or 'box'} {det.scores[i]:.2f}")
             colors.append((0, 200, 255))
-    return rr.Boxes2D(array=det.boxes.reshape(-1, 4), array_format=rr.Box2DFormat.XYXY,
-                      labels=labels, colors=colors)
+    return rr.Boxes2D(
+        array=det.boxes.reshape(-1, 4),
+        array_format=rr.Box2DFormat.XYXY,
+        labels=labels,
+        colors=colors,
+    )

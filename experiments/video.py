@@ -202,8 +202,13 @@ def write_video(
         )
     payload = trial_payload(run, float(fps))
     payload.update(
-        path=str(path), fps=float(fps), size=(w, h), inset=bool(inset),
-        detections=detections, render_quality=render_quality, quality=float(encode_quality),
+        path=str(path),
+        fps=float(fps),
+        size=(w, h),
+        inset=bool(inset),
+        detections=detections,
+        render_quality=render_quality,
+        quality=float(encode_quality),
     )
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     return _spawned(render_payload, payload)
@@ -358,8 +363,12 @@ class HipView:
         uv = self._project(np.where(front[:, None], pc, [[0.0, 0.0, -1.0]]))
         out = []
         for b in boxes:
-            inside = front & (uv[:, 0] >= b[0]) & (uv[:, 0] <= b[2]) & (uv[:, 1] >= b[1]) & (
-                uv[:, 1] <= b[3]
+            inside = (
+                front
+                & (uv[:, 0] >= b[0])
+                & (uv[:, 0] <= b[2])
+                & (uv[:, 1] >= b[1])
+                & (uv[:, 1] <= b[3])
             )
             if not inside.any():
                 out.append(None)
@@ -389,7 +398,12 @@ class HipView:
             boxes, scores, dist, image_width=self.rgb_size[0], focal_px=self.sensors.rgb_focal_px
         )
         return InsetDetections(
-            boxes, np.asarray(scores, dtype=np.float64), names, dist, sel.index, sel.trigger,
+            boxes,
+            np.asarray(scores, dtype=np.float64),
+            names,
+            dist,
+            sel.index,
+            sel.trigger,
             self.mode,
         )
 
@@ -438,9 +452,16 @@ def render_payload(payload: dict) -> dict:
     overlay = _Overlay(w, h, series, fps, payload["label"])
     det_every = max(1, int(round(fps / 10.0)))  # the pipeline's 10 Hz frame rate
     writer = imageio.get_writer(
-        payload["path"], format="FFMPEG", mode="I", fps=fps, codec="libx264",
-        quality=payload["quality"], pixelformat="yuv420p", macro_block_size=2,
-        ffmpeg_log_level="error", output_params=["-preset", "veryfast"],
+        payload["path"],
+        format="FFMPEG",
+        mode="I",
+        fps=fps,
+        codec="libx264",
+        quality=payload["quality"],
+        pixelformat="yuv420p",
+        macro_block_size=2,
+        ffmpeg_log_level="error",
+        output_params=["-preset", "veryfast"],
     )
     det: InsetDetections | None = None
     mode = "none"
@@ -542,8 +563,13 @@ class _Overlay:
         nan = np.full(n, np.nan)
         self.tau_adj = series.get("tau_adj_nm", nan)
         self.tau_exo = series.get("exo_hip_torque_nm", nan)
-        finite = np.concatenate([self.tau_adj[np.isfinite(self.tau_adj)],
-                                 self.tau_exo[np.isfinite(self.tau_exo)], [10.0]])
+        finite = np.concatenate(
+            [
+                self.tau_adj[np.isfinite(self.tau_adj)],
+                self.tau_exo[np.isfinite(self.tau_exo)],
+                [10.0],
+            ]
+        )
         self.tau_max = float(max(10.0, 5.0 * math.ceil(np.max(np.abs(finite)) / 5.0)))
         self.s = max(0.6, min(w / 640.0, h / 480.0))
         self.chart_h = int(80 * self.s)
@@ -565,8 +591,10 @@ class _Overlay:
         fs = 0.5 * s
         lines = [
             (self.label, (230, 230, 230)),
-            (f"t = {t:6.2f} s   phase: {self.phase_names.get(phase, '?')}",
-             PHASE_COLORS.get(phase, (230, 230, 230))),
+            (
+                f"t = {t:6.2f} s   phase: {self.phase_names.get(phase, '?')}",
+                PHASE_COLORS.get(phase, (230, 230, 230)),
+            ),
             (f"assist cmd {_fmt(ta)} Nm  delivered {_fmt(te)} Nm", (255, 255, 255)),
             (f"payload class: {CLASS_NAMES.get(cls, '?')}", CLASS_COLORS.get(cls, (200,) * 3)),
         ]
@@ -585,10 +613,26 @@ class _Overlay:
             if np.isfinite(ta):
                 ay = by1 - int((by1 - by0) * min(1.0, max(0.0, ta / self.tau_max)))
                 cv2.line(frame, (bx0 - 4, ay), (bx1 + 4, ay), (255, 255, 255), 2)
-            cv2.putText(frame, f"{self.tau_max:g}", (bx0 - int(4 * s), by0 - int(5 * s)), font,
-                        0.35 * s, (220, 220, 220), 1, cv2.LINE_AA)
-            cv2.putText(frame, "Nm", (bx0 - int(2 * s), by1 + int(13 * s)), font, 0.35 * s,
-                        (220, 220, 220), 1, cv2.LINE_AA)
+            cv2.putText(
+                frame,
+                f"{self.tau_max:g}",
+                (bx0 - int(4 * s), by0 - int(5 * s)),
+                font,
+                0.35 * s,
+                (220, 220, 220),
+                1,
+                cv2.LINE_AA,
+            )
+            cv2.putText(
+                frame,
+                "Nm",
+                (bx0 - int(2 * s), by1 + int(13 * s)),
+                font,
+                0.35 * s,
+                (220, 220, 220),
+                1,
+                cv2.LINE_AA,
+            )
         # strip chart of the last seconds: phase band + torques
         x0c, x1c = int(40 * s), w - int(10 * s)
         y0c, y1c = y_chart + int(6 * s), h - int(14 * s)
@@ -600,10 +644,19 @@ class _Overlay:
                 c = PHASE_COLORS.get(int(ph[i]), (100, 100, 100))
                 cv2.rectangle(frame, (int(xs[i]), y1c + 2), (int(xs[i + 1]) + 1, y1c + 6), c, -1)
         cv2.line(frame, (x0c, y1c), (x1c, y1c), (160, 160, 160), 1)
-        cv2.putText(frame, f"{self.tau_max:g}", (int(6 * s), y0c + int(8 * s)), font, 0.35 * s,
-                    (200, 200, 200), 1, cv2.LINE_AA)
-        cv2.putText(frame, "0 Nm", (int(4 * s), y1c), font, 0.35 * s, (200, 200, 200), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            frame,
+            f"{self.tau_max:g}",
+            (int(6 * s), y0c + int(8 * s)),
+            font,
+            0.35 * s,
+            (200, 200, 200),
+            1,
+            cv2.LINE_AA,
+        )
+        cv2.putText(
+            frame, "0 Nm", (int(4 * s), y1c), font, 0.35 * s, (200, 200, 200), 1, cv2.LINE_AA
+        )
         for arr, color in ((self.tau_adj, (255, 255, 255)), (self.tau_exo, (60, 200, 255))):
             v = arr[lo : k + 1]
             ok = np.isfinite(v)
@@ -612,10 +665,26 @@ class _Overlay:
             ys = y1c - np.clip(v / self.tau_max, 0, 1) * (y1c - y0c)
             pts = np.stack([xs[ok], ys[ok]], 1).astype(np.int32)
             cv2.polylines(frame, [pts], False, color, 1, cv2.LINE_AA)
-        cv2.putText(frame, "cmd", (x0c + 4, y0c + int(10 * s)), font, 0.35 * s, (255, 255, 255),
-                    1, cv2.LINE_AA)
-        cv2.putText(frame, "delivered", (x0c + int(34 * s), y0c + int(10 * s)), font, 0.35 * s,
-                    (60, 200, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            frame,
+            "cmd",
+            (x0c + 4, y0c + int(10 * s)),
+            font,
+            0.35 * s,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
+        cv2.putText(
+            frame,
+            "delivered",
+            (x0c + int(34 * s), y0c + int(10 * s)),
+            font,
+            0.35 * s,
+            (60, 200, 255),
+            1,
+            cv2.LINE_AA,
+        )
         # inset, top right
         if inset is not None:
             iw, ih = _inset_size(w)
@@ -626,8 +695,16 @@ class _Overlay:
             frame[yi : yi + ih, xi : xi + iw] = small
             cv2.rectangle(frame, (xi - 1, yi - 1), (xi + iw, yi + ih), (230, 230, 230), 1)
             _shade(frame, xi, yi + ih + 1, xi + int(80 * s), yi + ih + int(16 * s))
-            cv2.putText(frame, "hip camera", (xi + 3, yi + ih + int(12 * s)), font, 0.38 * s,
-                        (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(
+                frame,
+                "hip camera",
+                (xi + 3, yi + ih + int(12 * s)),
+                font,
+                0.38 * s,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
         return frame
 
 
