@@ -69,7 +69,8 @@ class CNNHead(nn.Module):
         self.out = nn.Linear(32 + 3, 3)
 
     def forward(self, fmap: torch.Tensor, geom: torch.Tensor) -> torch.Tensor:
-        z = self.mlp(fmap.float().mean(dim=(2, 3)))
+        pooled = fmap.float() if fmap.ndim == 2 else fmap.float().mean(dim=(2, 3))
+        z = self.mlp(pooled)
         return self.out(torch.cat([z, geom / _GEOM_SCALE], 1))
 
 
@@ -85,7 +86,9 @@ class AttentionHead(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, 256), nn.ReLU(), nn.Dropout(0.4), nn.Linear(256, 3))
 
     def forward(self, fmap: torch.Tensor, geom: torch.Tensor | None = None) -> torch.Tensor:
-        t = self.proj(fmap.float().flatten(2).transpose(1, 2))
+        # (N, C, h, w) feature map, or (N, h*w, C) tokens already
+        t = fmap.float() if fmap.ndim == 3 else fmap.float().flatten(2).transpose(1, 2)
+        t = self.proj(t)
         if t.shape[1] == self.pos.shape[1]:
             t = t + self.pos
         h = self.norm(t)

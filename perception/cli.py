@@ -69,6 +69,20 @@ def add_parser(subparsers) -> None:
         help="extra close-range held-out views for classifier crops (0)",
     )
     d.add_argument("--views-per-scene", type=int, default=16, help="views per random scene (16)")
+    d.add_argument(
+        "--close-range",
+        type=float,
+        nargs=2,
+        default=(1.2, 2.3),
+        metavar=("MIN", "MAX"),
+        help="camera-to-box distance of the close-range views, m (1.2 2.3: the latch range)",
+    )
+    d.add_argument(
+        "--crop-jitter",
+        type=_positive(int),
+        default=0,
+        help="extra crops per box with jittered box edges (detector-like errors; 0)",
+    )
     d.add_argument("--workers", type=int, default=2, help="render processes (2)")
     d.set_defaults(func=_run_dataset)
 
@@ -78,16 +92,41 @@ def add_parser(subparsers) -> None:
         description="Train the detector head and both payload heads (frozen "
         "pretrained backbone), and the from-scratch comparison.",
     )
-    t.add_argument("--data", type=Path, required=True, help="folder from `perception dataset`")
+    t.add_argument(
+        "--data",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="folder(s) from `perception dataset` (several are concatenated)",
+    )
     t.add_argument("--out", type=Path, required=True, help="weights folder (replaced atomically)")
+    t.add_argument(
+        "--detector-from",
+        type=Path,
+        default=None,
+        help="keep the detector head (and its metrics) of this weights folder instead of "
+        "training one",
+    )
+    t.add_argument(
+        "--feature-cache",
+        type=Path,
+        default=None,
+        help="file caching the frozen backbone's crop features between runs",
+    )
     t.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     t.add_argument("--det-epochs", type=_positive(int), default=30, help="detector epochs (30)")
-    t.add_argument("--cls-epochs", type=_positive(int), default=40, help="classifier epochs (40)")
+    t.add_argument(
+        "--cls-epochs",
+        type=_positive(int),
+        default=80,
+        help="most classifier-head epochs (80; early stopping on validation, patience 12)",
+    )
     t.add_argument(
         "--scratch-epochs",
         type=_positive(int),
         default=4,
-        help="epochs of the from-scratch comparison networks (4; 0 skips them)",
+        help="most epochs of the from-scratch comparison networks (4; early stopping on "
+        "validation, patience 3; 0 skips them)",
     )
     t.set_defaults(func=_run_train)
 
@@ -96,7 +135,13 @@ def add_parser(subparsers) -> None:
         help="evaluate weights on a dataset's held-out split",
         description="AP@0.5 of the detector and accuracy of both classifiers.",
     )
-    e.add_argument("--data", type=Path, required=True, help="folder from `perception dataset`")
+    e.add_argument(
+        "--data",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="folder(s) from `perception dataset` (their test splits are concatenated)",
+    )
     e.add_argument("--weights", type=Path, default=None, help="weights (default: shipped)")
     e.add_argument("--out", type=Path, required=True, help="output folder with metrics.json")
     e.add_argument(
@@ -123,6 +168,8 @@ def _run_dataset(args) -> int:
         n_train_close=args.n_train_close,
         n_test_close=args.n_test_close,
         views_per_scene=args.views_per_scene,
+        close_range_m=tuple(args.close_range),
+        crop_jitter=args.crop_jitter,
         seed=args.seed,
     )
     total = args.n_train + args.n_test + args.n_train_close + args.n_test_close
@@ -146,10 +193,19 @@ def _run_train(args) -> int:
     torch.manual_seed(args.seed)
     train, test = tr.load_data(args.data)
     n = len(train["rgb"])
-    with _bar(2 * n + 4 * len(train["crops"]), "training") as bar, atomic_dir(args.out) as tmp:
-        det_head, det_metrics = tr.train_detector(
-            train, seed=args.seed, epochs=args.det_epochs, progress=bar.update
-        )
+    kept = None
+    if args.detector_from is not None:
+        src = Path(args.detector_from)
+        if not (src / "detector_head.pt").is_file():
+            raise PerceptionCliError(f"{src / 'detector_head.pt'} not found (--detector-from)")
+        kept = {"bytes": (src / "detector_head.pt").read_bytes(), "metrics": None}
+        if (src / "metrics.json").is_file():
+            kept["metrics"] = json.loads((src / "metrics.json").read_text()).get("detector")
+    with _bar(2 * n + 6 * len(train["crops"]), "training") as bar, atomic_dir(args.out) as tmp:
+        if kept is None:
+            det_head, det_metrics = tr.train_detector(
+                train, seed=args.seed, epochs=args.det_epochs, progress=bar.update
+            )
         heads, cls_metrics = tr.train_classifiers(
             train,
             test,
@@ -158,25 +214,38 @@ def _run_train(args) -> int:
             scratch_epochs=args.scratch_epochs,
             scratch=args.scratch_epochs > 0,
             progress=bar.update,
+            feature_cache=args.feature_cache,
         )
-        from perception.backbones import load_backbone
+        if kept is None:
+            from perception.backbones import load_backbone
 
-        det_test = tr.evaluate_detector(
-            load_backbone(upto="s16").eval(), det_head, test["rgb"], test["labels"]
-        )
+            det_test = tr.evaluate_detector(
+                load_backbone(upto="s16").eval(), det_head, test["rgb"], test["labels"]
+            )
+            det_all = {**det_metrics, "test_held_out": det_test}
+        else:
+            det_all = {**(kept["metrics"] or {}), "kept_from": str(args.detector_from)}
         metrics = {
             "seed": args.seed,
-            "detector": {**det_metrics, "test_held_out": det_test},
+            "detector": det_all,
             "classifiers": cls_metrics,
-            "dataset": json.loads((Path(args.data) / "dataset.json").read_text()),
+            "dataset": [json.loads((Path(d) / "dataset.json").read_text()) for d in args.data],
         }
-        tr.save_weights(tmp, det_head, heads)
+        if len(metrics["dataset"]) == 1:
+            metrics["dataset"] = metrics["dataset"][0]
+        if kept is None:
+            tr.save_weights(tmp, det_head, heads)
+        else:
+            tr.save_weights(tmp, None, heads)
+            (tmp / "detector_head.pt").write_bytes(kept["bytes"])
         cmd = (
             "exolift perception train " + " ".join(shlex.quote(a) for a in sys.argv[3:])
             if sys.argv[1:3] == ["perception", "train"]
             else "exolift perception train "
-            + f"--data {args.data} --out {args.out} --seed {args.seed} --det-epochs {args.det_epochs} "
+            + f"--data {' '.join(map(str, args.data))} --out {args.out} --seed {args.seed} "
+            f"--det-epochs {args.det_epochs} "
             f"--cls-epochs {args.cls_epochs} --scratch-epochs {args.scratch_epochs}"
+            + (f" --detector-from {args.detector_from}" if args.detector_from else "")
         )
         tr.write_manifest(tmp, cmd, metrics)
     _print_metrics(metrics)
@@ -194,7 +263,7 @@ def _run_eval(args) -> int:
     from perception.models import load_models
 
     torch.manual_seed(args.seed)
-    test = ds.load(args.data, "test")
+    test = tr._concat([ds.load(d, "test") for d in args.data])
     out = {"seed": args.seed, "weights": str(args.weights or "shipped"), "classifiers": {}}
     with atomic_dir(args.out) as tmp:
         for head in HEADS:
@@ -216,23 +285,31 @@ def _run_eval(args) -> int:
     d = out["detector"]
     print(f"detector AP@0.5 held out: {d['ap50_all']:.3f} (in ToF range {d['ap50_in_range']:.3f})")
     for head, m in out["classifiers"].items():
-        print(f"classifier {head}: held-out accuracy {m['accuracy']:.3f} (n={m['n']})")
+        print(
+            f"classifier {head}: held-out accuracy {m['accuracy']:.3f} (n={m['n']}; per class "
+            + ", ".join(f"{a:.2f}" for a in m["accuracy_per_class"])
+            + f"; latch range {m['accuracy_latch_range']:.3f}, n={m['n_latch_range']})"
+        )
     print(f"wrote {args.out}")
     return 0
 
 
 def _print_metrics(m: dict) -> None:
     d = m["detector"]
-    print(
-        f"detector AP@0.5: val (in-distribution) {d['val']['ap50_all']:.3f}, "
-        f"held out {d['test_held_out']['ap50_all']:.3f} "
-        f"(in ToF range {d['test_held_out']['ap50_in_range']:.3f})"
-    )
+    if "val" in d and "test_held_out" in d:
+        print(
+            f"detector AP@0.5: val (in-distribution) {d['val']['ap50_all']:.3f}, "
+            f"held out {d['test_held_out']['ap50_all']:.3f} "
+            f"(in ToF range {d['test_held_out']['ap50_in_range']:.3f})"
+        )
     for k, v in m["classifiers"].items():
         if isinstance(v, dict) and "test_held_out" in v:
+            t = v["test_held_out"]
             print(
                 f"classifier {k}: val {v['val_in_distribution']['accuracy']:.3f}, "
-                f"held out {v['test_held_out']['accuracy']:.3f}"
+                f"held out {t['accuracy']:.3f} (per class "
+                + ", ".join(f"{a:.2f}" for a in t["accuracy_per_class"])
+                + f"; latch range {t['accuracy_latch_range']:.3f}, n={t['n_latch_range']})"
             )
 
 

@@ -68,8 +68,12 @@ class DatasetConfig:
         crop_max_depth_m: boxes nearer than this (median ToF depth) give crops.
         min_pixels: smallest visible box (segmentation pixels) that is labelled.
         shadow_prob: fraction of views rendered with shadows (the pipeline renders none).
-        n_train_close, n_test_close: extra views 0.6-2.2 m from a box (the distances at which
-            the pipeline classifies) that only add classifier crops.
+        n_train_close, n_test_close: extra views ``close_range_m`` from a box (the distances at
+            which the pipeline latches and classifies) that only add classifier crops.
+        close_range_m: (min, max) camera-to-box distance of the close-range views, m.
+        crop_jitter: extra crops per box with the box edges jittered (sd ``jitter_frac`` of the
+            box side, as a detector's box errs), stored as ``crops_jitter`` (M, K, S, S, 3).
+        jitter_frac: sd of the jitter of each box edge, fraction of the box's larger side.
         seed: master seed; the same seed gives the same dataset with any worker count.
     """
 
@@ -84,11 +88,18 @@ class DatasetConfig:
     shadow_prob: float = 0.2
     n_train_close: int = 0
     n_test_close: int = 0
+    close_range_m: tuple[float, float] = (1.2, 2.3)
+    crop_jitter: int = 0
+    jitter_frac: float = 0.06
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.n_train < 0 or self.n_test < 0 or self.n_train + self.n_test == 0:
-            raise DatasetError("n_train and n_test must be >= 0 and not both 0")
+        counts = (self.n_train, self.n_test, self.n_train_close, self.n_test_close)
+        if min(counts) < 0 or sum(counts) == 0:
+            raise DatasetError("view counts must be >= 0 and not all 0")
+        lo, hi = self.close_range_m
+        if not 0 < lo <= hi:
+            raise DatasetError(f"close_range_m must be 0 < min <= max, got {self.close_range_m}")
         if self.views_per_scene < 1:
             raise DatasetError("views_per_scene must be >= 1")
         if self.crop_scale < 1 or self.crop_size < 16:
@@ -270,7 +281,14 @@ def crop_square(image: np.ndarray, box: np.ndarray, size: int, margin: float = 0
 def _render_scene(args: tuple) -> dict:
     """Render all views of one scene (runs in a worker process)."""
     cfg_dict, split, scene_index, n_views, seed_words, close = args
-    cfg = DatasetConfig(**{**cfg_dict, "rgb_size": tuple(cfg_dict["rgb_size"])})
+    cfg = DatasetConfig(
+        **{
+            **cfg_dict,
+            "rgb_size": tuple(cfg_dict["rgb_size"]),
+            "close_range_m": tuple(cfg_dict.get("close_range_m", (1.2, 2.3))),
+        }
+    )
+    jit_rng = np.random.default_rng(np.random.SeedSequence([*seed_words, 7]))
     rng = np.random.default_rng(np.random.SeedSequence(seed_words))
     scene = _sample_scene(rng, split, scene_index)
     model = rig_spec(**scene).compile()
@@ -282,7 +300,7 @@ def _render_scene(args: tuple) -> dict:
         for b in scene["boxes"]
     }
     hi_size = (cfg.rgb_size[0] * cfg.crop_scale, cfg.rgb_size[1] * cfg.crop_scale)
-    frames, depths, labels, crops, crop_meta = [], [], [], [], []
+    frames, depths, labels, crops, crop_meta, crops_jit = [], [], [], [], [], []
     with HipSensors(
         model,
         rgb_size=cfg.rgb_size,
@@ -293,7 +311,10 @@ def _render_scene(args: tuple) -> dict:
         for v in range(n_views):
             target = scene["boxes"][int(rng.integers(len(scene["boxes"])))]
             near = close or rng.random() < 0.5
-            r = rng.uniform(0.6 if close else 0.5, 2.2) if near else rng.uniform(2.2, 4.0)
+            if close:
+                r = rng.uniform(*cfg.close_range_m)
+            else:
+                r = rng.uniform(0.5, 2.2) if near else rng.uniform(2.2, 4.0)
             phi = rng.uniform(0, 2 * math.pi)
             cam_xy = np.array(target.pos_xy) - r * np.array([math.cos(phi), math.sin(phi)])
             yaw = phi + math.radians(rng.uniform(-28, 28))
@@ -306,7 +327,10 @@ def _render_scene(args: tuple) -> dict:
             _set_lighting(model, base, rng)
             shadows = rng.random() < cfg.shadow_prob
             sensors.shadows = bool(shadows)
-            rgb, depth = sensors.read(data)
+            if close:  # crops only: no detector frame, the ToF frame still gives d
+                rgb, depth = None, sensors.tof.apply(sensors.render_depth_true(data), sensors.rng)
+            else:
+                rgb, depth = sensors.read(data)
             seg = sensors.segment(data)
             hi = None
             frame_labels = []
@@ -348,7 +372,16 @@ def _render_scene(args: tuple) -> dict:
                     if hi is None:
                         hi = sensors.render_rgb(data, hi_size)
                     crops.append(crop_square(hi, box * cfg.crop_scale, cfg.crop_size))
-                    crop_meta.append({**lab, "frame": -1 if close else v, "scene": scene_index})
+                    side = max(box[2] - box[0], box[3] - box[1])
+                    jit = []
+                    for _ in range(cfg.crop_jitter):
+                        jb = box + jit_rng.normal(0.0, cfg.jitter_frac * side, 4)
+                        jb = np.array([min(jb[0], jb[2] - 2), min(jb[1], jb[3] - 2), jb[2], jb[3]])
+                        jit.append(crop_square(hi, jb * cfg.crop_scale, cfg.crop_size))
+                    crops_jit.append(jit)
+                    crop_meta.append(
+                        {**lab, "frame": -1 if close else v, "scene": scene_index, "close": close}
+                    )
             if close:
                 continue
             frames.append(rgb)
@@ -371,6 +404,9 @@ def _render_scene(args: tuple) -> dict:
         if crops
         else np.zeros((0, cfg.crop_size, cfg.crop_size, 3), np.uint8),
         "crop_meta": crop_meta,
+        "crops_jitter": np.array(crops_jit, np.uint8).reshape(
+            len(crops), cfg.crop_jitter, cfg.crop_size, cfg.crop_size, 3
+        ),
         "focal_px": sensors.rgb_focal_px,
         "views": n_views,
     }
@@ -424,7 +460,8 @@ def render_split(
             for part in pool.imap(_render_scene, jobs):
                 parts.append(part)
                 if progress:
-                    progress(len(part["labels"]))
+                    # close-range jobs have no frames: count views, or the bar sits still
+                    progress(job_views(part))
     else:
         parts = []
         for job in jobs:
@@ -432,7 +469,17 @@ def render_split(
             if progress:
                 progress(job_views(parts[-1]))
     if not parts:
-        return {}
+        w, h = cfg.rgb_size
+        c = cfg.crop_size
+        return {
+            "frames": np.zeros((0, h, w, 3), np.uint8),
+            "depth_q": np.zeros((0, 180, 240), np.uint8),
+            "labels": [],
+            "crops": np.zeros((0, c, c, 3), np.uint8),
+            "crops_jitter": np.zeros((0, cfg.crop_jitter, c, c, 3), np.uint8),
+            "crop_meta": [],
+            "focal_px": float("nan"),
+        }
     offsets = np.cumsum([0] + [len(p["labels"]) for p in parts])
     crop_meta = []
     for off, p in zip(offsets, parts, strict=False):
@@ -443,6 +490,7 @@ def render_split(
         "depth_q": np.concatenate([p["depth_q"] for p in parts]),
         "labels": [lab for p in parts for lab in p["labels"]],
         "crops": np.concatenate([p["crops"] for p in parts]),
+        "crops_jitter": np.concatenate([p["crops_jitter"] for p in parts]),
         "crop_meta": crop_meta,
         "focal_px": parts[0]["focal_px"],
     }
@@ -461,7 +509,9 @@ def generate(cfg: DatasetConfig, out: Path, *, workers: int = 1, progress=None) 
     for split, n in (("train", cfg.n_train), ("test", cfg.n_test)):
         res = render_split(cfg, split, n, workers=workers, progress=progress)
         np.savez_compressed(out / f"{split}_frames.npz", rgb=res["frames"], depth_q=res["depth_q"])
-        np.savez_compressed(out / f"{split}_crops.npz", crops=res["crops"])
+        np.savez_compressed(
+            out / f"{split}_crops.npz", crops=res["crops"], crops_jitter=res["crops_jitter"]
+        )
         (out / f"{split}_labels.json").write_text(json.dumps(res["labels"]))
         (out / f"{split}_crops.json").write_text(json.dumps(res["crop_meta"]))
         classes = [m["payload_class"] for m in res["crop_meta"]]
@@ -470,8 +520,15 @@ def generate(cfg: DatasetConfig, out: Path, *, workers: int = 1, progress=None) 
             "boxes": sum(len(lab["boxes"]) for lab in res["labels"]),
             "crops": len(res["crop_meta"]),
             "crops_per_class": [classes.count(c) for c in range(3)],
-            "types": sorted({m["type_id"] for lab in res["labels"] for m in lab["boxes"]}),
-            "layouts": sorted({m["layout_id"] for lab in res["labels"] for m in lab["boxes"]}),
+            "crops_close_range": sum(bool(m.get("close")) for m in res["crop_meta"]),
+            "types": sorted(
+                {m["type_id"] for lab in res["labels"] for m in lab["boxes"]}
+                | {m["type_id"] for m in res["crop_meta"]}
+            ),
+            "layouts": sorted(
+                {m["layout_id"] for lab in res["labels"] for m in lab["boxes"]}
+                | {m["layout_id"] for m in res["crop_meta"]}
+            ),
             "focal_px": res["focal_px"],
         }
     (out / "dataset.json").write_text(json.dumps(info, indent=2))
@@ -500,5 +557,6 @@ def load(folder: Path, split: str) -> dict:
         "depth_m": frames["depth_q"].astype(np.float32) * ToFModel().step_m,
         "labels": json.loads((folder / f"{split}_labels.json").read_text()),
         "crops": crops["crops"],
+        "crops_jitter": crops["crops_jitter"] if "crops_jitter" in crops.files else None,
         "crop_meta": json.loads((folder / f"{split}_crops.json").read_text()),
     }

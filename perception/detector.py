@@ -202,7 +202,9 @@ def average_precision(
     """
     records = []  # (score, image, box)
     for i, (boxes, scores) in enumerate(detections):
-        for b, s in zip(np.asarray(boxes).reshape(-1, 4), np.asarray(scores).reshape(-1), strict=False):
+        for b, s in zip(
+            np.asarray(boxes).reshape(-1, 4), np.asarray(scores).reshape(-1), strict=False
+        ):
             records.append((float(s), i, b))
     records.sort(key=lambda r: -r[0])
     ign = ignore or [np.zeros(len(g), bool) for g in ground_truth]

@@ -267,8 +267,8 @@ class VisionPipeline(_Perception):
         rate_hz, latency_s, jitter_s, dropout_prob, seed: the timing model (module docstring).
         weights: folder of trained weights (default: the shipped ``assets/perception``).
         rgb_size: RGB resolution for detection, px.
-        head: payload classifier head, ``"attention"`` (default, the paper's better one) or
-            ``"cnn"`` (default: better on held-out boxes in metrics.json).
+        head: payload classifier head, ``"cnn"`` (default: the better one on the validation
+            split in metrics.json) or ``"attention"`` (the paper's better one).
         threshold: detector confidence threshold.
         tof: the ToF model (noise seeded from ``seed``).
 

@@ -155,13 +155,26 @@ def _crop_arrays(data: dict, idx=None):
         [meta[i]["height_m"] for i in idx],
         [meta[i]["depth_m"] for i in idx],
     )
-    y = torch.tensor([meta[i]["payload_class"] for i in idx])
+    y = torch.tensor([meta[i]["payload_class"] for i in idx], dtype=torch.long)
     return crops, geom, y
+
+
+def _jitter_arrays(data: dict, idx) -> np.ndarray:
+    """The jittered-box copies of the crops ``idx`` (the crops themselves where none)."""
+    jit = data.get("crops_jitter")
+    idx = np.asarray(idx)
+    if jit is None or jit.shape[1] == 0:
+        return data["crops"][idx][:, None]
+    return jit[idx]
 
 
 def _crop_val_split(data: dict) -> tuple[np.ndarray, np.ndarray]:
     val = np.array([_is_val(m["scene"]) for m in data["crop_meta"]], bool)
     return np.nonzero(~val)[0], np.nonzero(val)[0]
+
+
+LATCH_RANGE_M = (1.2, 2.2)
+"""Distances at which the pipeline latches and classifies (reported separately)."""
 
 
 @torch.no_grad()
@@ -171,26 +184,101 @@ def _features(backbone, crops: np.ndarray, batch: int = 64, progress=None) -> to
         out.append(backbone(crops_to_input(crops[i : i + batch]))["head"].half())
         if progress:
             progress(min(batch, len(crops) - i))
+    if not out:
+        return torch.zeros((0, 1280, 4, 4), dtype=torch.float16)
     return torch.cat(out)
 
 
-def _fit_head(head, feats, geom, y, *, seed, epochs, lr=1e-3, batch=64):
+def _pooled(f: torch.Tensor) -> torch.Tensor:
+    return f.float().mean(dim=(2, 3))
+
+
+def _tokens(f: torch.Tensor) -> torch.Tensor:
+    return f.float().flatten(2).transpose(1, 2).contiguous()
+
+
+def _train_views(train: dict, tr: np.ndarray) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+    """Training crops with their augmented copies: the crop, its mirror image, the
+    jittered-box crop(s) and their mirror images (labels and geometry repeated)."""
+    c, g, y = _crop_arrays(train, tr)
+    jit = _jitter_arrays(train, tr)
+    views = [c, c[:, :, ::-1]]
+    for k in range(jit.shape[1]):
+        views += [jit[:, k], jit[:, k, :, ::-1]]
+    reps = len(views)
+    return np.concatenate(views), g.repeat(reps, 1), y.repeat(reps)
+
+
+def _eval_logits(head, feats, geom, batch: int = 512) -> torch.Tensor:
+    head.eval()
+    with torch.no_grad():
+        return torch.cat(
+            [head(feats[i : i + batch], geom[i : i + batch]) for i in range(0, len(feats), batch)]
+        )
+
+
+def _fit_head(
+    head,
+    feats,
+    geom,
+    y,
+    *,
+    seed,
+    epochs,
+    lr=1e-3,
+    batch=64,
+    val=None,
+    patience=12,
+    feat_dropout=0.2,
+    geom_noise=0.05,
+):
+    """AdamW on precomputed features, class-balanced cross entropy, cosine learning rate.
+
+    Augmentation on the features: dropout of input channels (``feat_dropout``) and
+    multiplicative noise on width/height/distance (``geom_noise``, sd; the detector's box and
+    the ToF reading err). With ``val = (feats, geom, y)``: early stopping on validation
+    accuracy (ties broken by loss), keeping the best epoch's weights.
+    """
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-3)
-    # balanced classes: weight by inverse frequency
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-2)
+    steps = max(1, epochs * int(np.ceil(len(y) / batch)))
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
     counts = torch.bincount(y, minlength=3).float().clamp(min=1)
     wts = counts.sum() / (3 * counts)
-    head.train()
-    for _ in range(epochs):
+    best, best_key, since, history = None, None, 0, []
+    for epoch in range(epochs):
+        head.train()
         perm = torch.randperm(len(y), generator=gen)
         for i in range(0, len(y), batch):
             b = perm[i : i + batch]
-            loss = F.cross_entropy(head(feats[b], geom[b]), y[b], weight=wts)
+            f = feats[b].float()
+            if feat_dropout:
+                f = F.dropout(f, feat_dropout, training=True)
+            g = geom[b] * (1 + geom_noise * torch.randn(len(b), 3, generator=gen))
+            loss = F.cross_entropy(head(f, g), y[b], weight=wts)
             opt.zero_grad()
             loss.backward()
             opt.step()
+            sched.step()
+        if val is None:
+            continue
+        logits = _eval_logits(head, *val[:2])
+        acc = float((logits.argmax(1) == val[2]).float().mean())
+        vloss = float(F.cross_entropy(logits, val[2], weight=wts))
+        history.append({"epoch": epoch + 1, "val_accuracy": acc, "val_loss": vloss})
+        key = (acc, -vloss)
+        if best_key is None or key > best_key:
+            best_key, since = key, 0
+            best = {k: v.detach().clone() for k, v in head.state_dict().items()}
+        else:
+            since += 1
+            if since >= patience:
+                break
+    if best is not None:
+        head.load_state_dict(best)
     head.eval()
+    head.history = history
     return head
 
 
@@ -201,12 +289,50 @@ def _accuracy(logits: torch.Tensor, y: torch.Tensor, meta: list[dict] | None = N
     for t, p in zip(y.tolist(), pred.tolist(), strict=False):
         cm[t, p] += 1
     out["confusion"] = cm.tolist()
+    out["accuracy_per_class"] = [
+        float(cm[c, c] / cm[c].sum()) if cm[c].sum() else float("nan") for c in range(3)
+    ]
     if meta is not None:
-        tr = np.array([m["translucent"] for m in meta])
+        tr = np.array([m["translucent"] for m in meta], bool)
         ok = (pred == y).numpy()
         out["accuracy_translucent"] = float(ok[tr].mean()) if tr.any() else float("nan")
         out["accuracy_opaque"] = float(ok[~tr].mean()) if (~tr).any() else float("nan")
+        d = np.array([m["depth_m"] for m in meta], float)
+        lo, hi = LATCH_RANGE_M
+        near = (d >= lo) & (d <= hi)
+        out["latch_range_m"] = list(LATCH_RANGE_M)
+        out["n_latch_range"] = int(near.sum())
+        out["accuracy_latch_range"] = float(ok[near].mean()) if near.any() else float("nan")
+        both = near & tr
+        out["accuracy_latch_range_translucent"] = (
+            float(ok[both].mean()) if both.any() else float("nan")
+        )
+        if near.any():
+            cm2 = np.zeros((3, 3), int)
+            for t, p in zip(y[near].tolist(), pred[near].tolist(), strict=False):
+                cm2[t, p] += 1
+            out["confusion_latch_range"] = cm2.tolist()
     return out
+
+
+def _cached_features(backbone, arrays: dict, cache: Path | None, progress=None) -> dict:
+    """Backbone features of each named crop array, from ``cache`` when its key matches."""
+    key = {
+        k: [
+            int(v.shape[0]),
+            hashlib.sha256(np.ascontiguousarray(v[:: max(1, len(v) // 64)]).tobytes()).hexdigest(),
+        ]
+        for k, v in arrays.items()
+    }
+    if cache is not None and Path(cache).is_file():
+        stored = torch.load(cache, weights_only=False)
+        if stored.get("key") == key:
+            log.info("features from %s", cache)
+            return stored["feats"]
+    feats = {k: _features(backbone, v, progress=progress) for k, v in arrays.items()}
+    if cache is not None:
+        torch.save({"key": key, "feats": feats}, cache)
+    return feats
 
 
 def train_classifiers(
@@ -214,56 +340,92 @@ def train_classifiers(
     test: dict,
     *,
     seed: int,
-    epochs: int = 40,
+    epochs: int = 80,
     scratch_epochs: int = 6,
     scratch: bool = True,
     progress=None,
+    feature_cache: Path | None = None,
+    patience: int = 12,
+    scratch_patience: int = 3,
+    attention_epochs: int = 25,
+    attention_patience: int = 5,
 ) -> tuple[dict[str, nn.Module], dict]:
-    """Frozen-pretrained heads (shipped) and, for comparison, trained-from-scratch networks."""
+    """Frozen-pretrained heads (shipped) and, for comparison, trained-from-scratch networks.
+
+    Both see the same crops at the same 128 px resolution with the same augmentations
+    (mirror images, jittered-box crops, geometry noise) and stop early on the validation split.
+    """
     tr, va = _crop_val_split(train)
     if len(tr) < 30:
         raise TrainingError(f"only {len(tr)} training crops; render more data (--n-train)")
     backbone = load_backbone(upto="head").eval()
-    c_tr, g_tr, y_tr = _crop_arrays(train, tr)
+    c_aug, g_aug, y_aug = _train_views(train, tr)
     c_va, g_va, y_va = _crop_arrays(train, va)
     c_te, g_te, y_te = _crop_arrays(test)
-    # frozen: features once (plus horizontally flipped training crops)
-    f_tr = torch.cat(
-        [
-            _features(backbone, c_tr, progress=progress),
-            _features(backbone, c_tr[:, :, ::-1], progress=progress),
-        ]
+    feats = _cached_features(
+        backbone, {"train": c_aug, "val": c_va, "test": c_te}, feature_cache, progress
     )
-    g_tr2, y_tr2 = torch.cat([g_tr, g_tr]), torch.cat([y_tr, y_tr])
-    f_va = _features(backbone, c_va, progress=progress)
-    f_te = _features(backbone, c_te, progress=progress)
     meta_va = [train["crop_meta"][i] for i in va]
+    y_tr = torch.tensor([train["crop_meta"][i]["payload_class"] for i in tr])
+    close_tr = sum(bool(train["crop_meta"][i].get("close")) for i in tr)
     heads, metrics = (
         {},
         {
             "train_crops": int(len(tr)),
+            "train_crops_close_range": int(close_tr),
+            "train_views_augmented": int(len(y_aug)),
             "val_crops": int(len(va)),
             "test_crops": int(len(y_te)),
             "train_crops_per_class": torch.bincount(y_tr, minlength=3).tolist(),
+            "val_crops_per_class": torch.bincount(y_va, minlength=3).tolist(),
+            "test_crops_per_class": torch.bincount(y_te, minlength=3).tolist(),
         },
     )
     for kind in HEADS:
         t0 = time.perf_counter()
-        head = _fit_head(make_head(kind), f_tr, g_tr2, y_tr2, seed=seed, epochs=epochs)
-        with torch.no_grad():
-            metrics[f"{kind}_frozen"] = {
-                "val_in_distribution": _accuracy(head(f_va, g_va), y_va, meta_va),
-                "test_held_out": _accuracy(head(f_te, g_te), y_te, test["crop_meta"]),
-                "train_s": time.perf_counter() - t0,
-            }
+        # the CNN head only sees pooled features: pool once; the attention head its tokens
+        # (float32 once: converting half tensors per step dominated the training time)
+        prep = _pooled if kind == "cnn" else _tokens
+        f_tr, f_va, f_te = (prep(feats[k]) for k in ("train", "val", "test"))
+        head = _fit_head(
+            make_head(kind),
+            f_tr,
+            g_aug,
+            y_aug,
+            seed=seed,
+            epochs=epochs if kind == "cnn" else min(epochs, attention_epochs),
+            val=(f_va, g_va, y_va),
+            patience=patience if kind == "cnn" else min(patience, attention_patience),
+        )
+        metrics[f"{kind}_frozen"] = {
+            "val_in_distribution": _accuracy(_eval_logits(head, f_va, g_va), y_va, meta_va),
+            "test_held_out": _accuracy(_eval_logits(head, f_te, g_te), y_te, test["crop_meta"]),
+            "train_s": time.perf_counter() - t0,
+            "epochs_run": len(head.history),
+            "best_epoch": max(head.history, key=lambda h: (h["val_accuracy"], -h["val_loss"]))[
+                "epoch"
+            ]
+            if head.history
+            else epochs,
+        }
         heads[kind] = head
+        log.info("%s frozen: %s", kind, metrics[f"{kind}_frozen"]["test_held_out"]["accuracy"])
         if progress:
             progress(0)
     if scratch:
         for kind in HEADS:
             t0 = time.perf_counter()
-            net = _train_scratch(
-                kind, c_tr, g_tr, y_tr, seed=seed, epochs=scratch_epochs, progress=progress
+            net, hist = _train_scratch(
+                kind,
+                c_aug,
+                g_aug,
+                y_aug,
+                seed=seed,
+                epochs=scratch_epochs,
+                val=(c_va, g_va, y_va),
+                patience=scratch_patience,
+                progress=progress,
+                epoch_size=len(tr),
             )
             with torch.no_grad():
                 metrics[f"{kind}_scratch"] = {
@@ -271,15 +433,22 @@ def train_classifiers(
                     "test_held_out": _accuracy(_logits(net, c_te, g_te), y_te, test["crop_meta"]),
                     "train_s": time.perf_counter() - t0,
                     "epochs": scratch_epochs,
+                    "epochs_run": len(hist),
+                    "history": hist,
                 }
+            log.info(
+                "%s scratch: %s", kind, metrics[f"{kind}_scratch"]["test_held_out"]["accuracy"]
+            )
     return heads, metrics
 
 
-SCRATCH_SIZE = 64
-"""Crop side for the from-scratch networks, px (a quarter of the pixels, for 2 CPU cores)."""
+SCRATCH_SIZE = 128
+"""Crop side for the from-scratch networks, px (the same as the frozen variants see)."""
 
 
 def _small(x: torch.Tensor) -> torch.Tensor:
+    if x.shape[-1] == SCRATCH_SIZE and x.shape[-2] == SCRATCH_SIZE:
+        return x
     return F.interpolate(x, size=(SCRATCH_SIZE, SCRATCH_SIZE), mode="bilinear", align_corners=False)
 
 
@@ -294,34 +463,67 @@ def _logits(net, crops, geom, batch: int = 64) -> torch.Tensor:
     )
 
 
-def _train_scratch(kind, crops, geom, y, *, seed, epochs, batch=32, progress=None):
+def _train_scratch(
+    kind,
+    crops,
+    geom,
+    y,
+    *,
+    seed,
+    epochs,
+    batch=32,
+    val=None,
+    patience=3,
+    progress=None,
+    epoch_size=None,
+):
     """The same backbone architecture from random initialisation, trained end to end.
 
-    Trained on crops downscaled to ``SCRATCH_SIZE`` to fit the CPU budget (the frozen variants
-    see 128 px crops), which this comparison's figures must be read with.
+    Same crops (and augmented copies), same 128 px resolution as the frozen variants; an
+    epoch is ``epoch_size`` samples drawn from the augmented set (default: all of it; the
+    distinct crops' count makes it one view of each crop on average). Early stopping on
+    validation accuracy.
     """
+    epoch_size = len(y) if epoch_size is None else min(int(epoch_size), len(y))
     torch.manual_seed(seed)
     net = PayloadClassifier(load_backbone(upto="head", pretrained=False), make_head(kind))
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
+    steps = max(1, epochs * int(np.ceil(epoch_size / batch)))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2e-3, total_steps=steps)
     gen = torch.Generator().manual_seed(seed)
     counts = torch.bincount(y, minlength=3).float().clamp(min=1)
     wts = counts.sum() / (3 * counts)
-    for _ in range(epochs):
+    best, best_acc, since, hist = None, -1.0, 0, []
+    for epoch in range(epochs):
         net.train()
-        perm = torch.randperm(len(y), generator=gen)
-        for i in range(0, len(y), batch):
+        perm = torch.randperm(len(y), generator=gen)[:epoch_size]
+        for i in range(0, epoch_size, batch):
             b = perm[i : i + batch].numpy()
             x = _small(crops_to_input(crops[b]))
-            flip = torch.rand(len(b), generator=gen) < 0.5
-            x[flip] = x[flip].flip(-1)
-            loss = F.cross_entropy(net(x, geom[b]), y[b], weight=wts)
+            g = geom[b] * (1 + 0.05 * torch.randn(len(b), 3, generator=gen))
+            loss = F.cross_entropy(net(x, g), y[b], weight=wts)
             opt.zero_grad()
             loss.backward()
             opt.step()
+            sched.step()
             if progress:
                 progress(0)
+        if val is None:
+            continue
+        acc = float((_logits(net, *val[:2]).argmax(1) == val[2]).float().mean())
+        hist.append({"epoch": epoch + 1, "val_accuracy": acc})
+        log.info("scratch %s epoch %d val %.3f", kind, epoch + 1, acc)
+        if acc > best_acc:
+            best_acc, since = acc, 0
+            best = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        else:
+            since += 1
+            if since >= patience:
+                break
+    if best is not None:
+        net.load_state_dict(best)
     net.eval()
-    return net
+    return net, hist
 
 
 def save_weights(out: Path, det_head: nn.Module, heads: dict[str, nn.Module]) -> None:
@@ -331,7 +533,8 @@ def save_weights(out: Path, det_head: nn.Module, heads: dict[str, nn.Module]) ->
     def half(m):
         return {k: (v.half() if v.is_floating_point() else v) for k, v in m.state_dict().items()}
 
-    torch.save(half(det_head), out / "detector_head.pt")
+    if det_head is not None:
+        torch.save(half(det_head), out / "detector_head.pt")
     for kind, h in heads.items():
         torch.save(half(h), out / f"classifier_{kind}.pt")
 
@@ -348,5 +551,32 @@ def write_manifest(folder: Path, command: str, metrics: dict) -> None:
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
 
 
-def load_data(folder: Path) -> tuple[dict, dict]:
-    return ds.load(folder, "train"), ds.load(folder, "test")
+def _concat(parts: list[dict]) -> dict:
+    if len(parts) == 1:
+        return parts[0]
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth_m", "crops")}
+    out["labels"] = [lab for p in parts for lab in p["labels"]]
+    out["crop_meta"] = [m for p in parts for m in p["crop_meta"]]
+    jits = []
+    k = max(
+        (p["crops_jitter"].shape[1] for p in parts if p.get("crops_jitter") is not None), default=0
+    )
+    for p in parts:
+        j = p.get("crops_jitter")
+        if j is None or j.shape[1] < k:
+            # no jittered copies in this folder: repeat the crops themselves
+            j = np.repeat(p["crops"][:, None], k, axis=1)
+        jits.append(j[:, :k])
+    out["crops_jitter"] = np.concatenate(jits) if jits else None
+    return out
+
+
+def load_data(folder) -> tuple[dict, dict]:
+    """Train and test splits of one dataset folder, or several concatenated (e.g. the
+    default views and extra close-range crops rendered separately; scene numbers of
+    close-range views are offset, so the validation split stays by scene)."""
+    folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
+    return (
+        _concat([ds.load(f, "train") for f in folders]),
+        _concat([ds.load(f, "test") for f in folders]),
+    )

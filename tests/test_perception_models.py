@@ -22,7 +22,9 @@ from sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
 
 # Floors stated in docs/perception.md, set below the figures measured on the full held-out
 # split so that a small fresh sample passes reliably.
-# Measured on this fixture (seed 12345): AP50 0.730, CNN-head accuracy 0.444 on 36 crops.
+# Measured on this fixture (seed 12345): AP50 0.730; CNN-head accuracy 0.463 on 41 crops
+# (close-range views now 1.2-2.3 m; the previous weights: 0.512 on the same crops, 0.444 on the
+# old fixture's 36). The floor is unchanged: the new heads are not better on held-out boxes.
 AP50_FLOOR = 0.60
 CLASSIFIER_FLOOR = 0.40  # chance is 1/3; held-out classification is barely above it
 
