@@ -484,15 +484,18 @@ def render_payload(payload: dict) -> dict:
             )
             mode = "none" if payload["detections"] == "none" else hip.mode
         t0 = time.perf_counter()
+        inset_img = None
         for k in range(n):
             _set_state(model, data, payload["qpos"][k])
             main.update_scene(data, camera="tracking")
             _fast_flags(main, _shadows(payload))
             frame = main.render()
-            inset_img = None
-            if hip is not None:
+            if hip is None:
+                inset_img = None
+            elif k % det_every == 0 or inset_img is None:
+                # the inset shows the hip camera as the pipeline gets it: a new frame at 10 Hz
                 rgb = hip.rgb(data)
-                if mode != "none" and k % det_every == 0:
+                if mode != "none":
                     det = hip.detect(data, rgb)
                 cls = int(series.get("payload_class_est", np.full(n, -1))[k])
                 dec = decision_at(payload["decisions"], float(times[k]), cls)
