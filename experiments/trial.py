@@ -368,9 +368,6 @@ class Trial:
             p.name: float(m.body_subtreemass[self.box_body[p.name]]) for p in self.placements
         }
         self.floor_geom = m.geom("floor").id
-        self._jp, self._jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        self._jpd, self._jrd = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        self._jac_hand: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.soles = [m.site(HUMAN_PREFIX + f"foot_{s}_sole").id for s in ("l", "r")]
         feet = {m.body(HUMAN_PREFIX + f"foot_{s}").id for s in ("l", "r")}
         self._feet_geoms = {
@@ -797,7 +794,6 @@ class Trial:
         a = jac[:, rv].T * self._wscale  # 6 x 12, full row rank
         w = a.T @ np.linalg.solve(a @ a.T, tau[rv]) * self._wscale  # least-norm solution
         tau[self.human_v] -= jac[:, self.human_v].T @ w
-        self._last_ground_wrench = w
 
     def _constrained(self, held: str | None) -> tuple[np.ndarray, np.ndarray]:
         """The non-human dofs moved through constraints (the exoskeleton's followers and the
@@ -952,30 +948,23 @@ class Trial:
                 drive_cols[k] = np.full(len(log["time_s"]), np.nan)
             drive_cols[k][i] = v
 
-    def constraint_qfrc(self, eq_ids) -> np.ndarray:
-        """Generalised force of the given equality constraints (J^T f over their rows)."""
+    def _rows_qfrc(self, start: int, stop: int) -> np.ndarray:
+        """Generalised force of constraint rows ``start:stop`` (J^T f): the couplings' rows
+        come first, a held box's two grasp welds next (see :meth:`_constrained`)."""
         m, d = self.model, self.data
-        out = np.zeros(m.nv)
-        rows = np.nonzero(
-            (d.efc_type[: d.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-            & np.isin(d.efc_id[: d.nefc], eq_ids)
-        )[0]
-        if rows.size == 0:
-            return out
         jac = d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)  # dense (set in _build)
-        return jac[rows].T @ d.efc_force[rows]
+        return jac[start:stop].T @ d.efc_force[start:stop]
 
     def _coupling_qfrc(self) -> np.ndarray:
-        return self.constraint_qfrc(self.coupling_eq)
+        return self._rows_qfrc(0, self._coupling_rows)
 
     def _hand_load(self, held) -> float:
+        """Vertical force the hands exert on the held box (N)."""
         if held is None:
             return 0.0
-        eqs = [self.grasp_eq[(held, s)] for s in "lr"]
-        f = self.constraint_qfrc(eqs)
-        # vertical force the hands exert on the box = box's weight share held: box dofs z
-        v = self.box_vadr[held]
-        return float(f[v + 2])
+        c = self._coupling_rows
+        f = self._rows_qfrc(c, c + 12)
+        return float(f[self.box_vadr[held] + 2])
 
     def _check(self, t: float) -> None:
         d = self.data

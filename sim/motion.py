@@ -806,7 +806,3 @@ def hold_reference(
     b.hold(depth, duration_s, "bottom", box)
     _, info = kin.pose(posture(kin, style, depth), box_mass_kg=box_mass_kg)
     return b.reference({box: (info["hands"][0], 0.0, -math.pi / 2)}), {"hands": info["hands"]}
-
-
-def with_params(params: MotionParams, **changes) -> MotionParams:
-    return replace(params, **changes)
