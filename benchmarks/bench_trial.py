@@ -28,7 +28,7 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
     )
     opts = TrialOptions()
     t0 = time.perf_counter()
-    ctl, calib = make_drive(spec, opts, spec.seed)
+    ctl, calib = make_drive(spec, opts)
     trial = Trial(spec, ControllerDrive(ctl))
     trial.start()
     setup_s = time.perf_counter() - t0

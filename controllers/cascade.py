@@ -50,6 +50,8 @@ LOG_COLUMNS = (
     "tau_ref_nm",
     "assist_scale",
 )
+#: The contract's controller columns (``timeseries.parquet``), in :data:`LOG_COLUMNS` order.
+CONTRACT_COLUMNS = LOG_COLUMNS[1:10]
 _LIMIT_BITS = tuple(LIMIT_NAMES.items())
 #: Plausibility ranges of the sensors (beyond them a reading counts as a fault, "out_of_range"):
 #: gyro +-2000 deg/s and accelerometer +-16 g (the IMU's full scale), spring deflection

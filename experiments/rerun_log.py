@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.cascade import CONTRACT_COLUMNS
 from experiments.video import (
     CLASS_COLORS,
     CLASS_NAMES,
@@ -48,15 +49,7 @@ __all__ = ["EXO_COLUMNS", "write_rrd"]
 #: Time-series columns logged under ``exo/`` (the rest of the numeric ones go under ``human/``
 #: or ``muscles/``).
 EXO_COLUMNS = (
-    "theta_est_rad",
-    "dtheta_est_rad_s",
-    "ddtheta_est_rad_s2",
-    "tau_cmd_nm",
-    "k_pyl",
-    "tau_adj_nm",
-    "tau_spring_nm",
-    "motor_current_a",
-    "dob_estimate_nm",
+    *CONTRACT_COLUMNS,
     "exo_hip_torque_nm",
     "exo_l5s1_moment_nm",
     "exo_hip_moment_l_nm",

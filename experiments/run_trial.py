@@ -20,7 +20,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from controllers.cascade import ExoController
+from controllers.cascade import CONTRACT_COLUMNS, ExoController
 from controllers.imu import ImuConfig
 from controllers.law import (
     MEDIUM_FRACTION_BASELINE,
@@ -148,17 +148,7 @@ class ControllerDrive(ExoDrive):
     """The controller cascade driving the SEA (or the ideal source with ``--ablate sea``),
     fed the payload class by a perception source (adaptive) or by none (static levels)."""
 
-    columns = (
-        "theta_est_rad",
-        "dtheta_est_rad_s",
-        "ddtheta_est_rad_s2",
-        "tau_cmd_nm",
-        "k_pyl",
-        "tau_adj_nm",
-        "tau_spring_nm",
-        "motor_current_a",
-        "dob_estimate_nm",
-    )
+    columns = CONTRACT_COLUMNS
 
     def __init__(self, controller: ExoController, perception=None) -> None:
         self.ctl = controller
@@ -251,7 +241,7 @@ def calibration_peaks(subject: Subject, law: LawParams, *, seed: int) -> tuple[f
 # Running and writing
 
 
-def make_drive(spec: TrialSpec, opts: TrialOptions, model_seed: int):
+def make_drive(spec: TrialSpec, opts: TrialOptions):
     """The drive and the calibration record for a condition."""
     if not spec.exo:
         return None, None
@@ -281,7 +271,7 @@ def run_trial(spec: TrialSpec, opts: TrialOptions | None = None, *, progress=Non
     """Run a trial; returns a dict with ``summary``, ``timeseries`` (columns) and ``result``."""
     opts = opts or TrialOptions()
     wall0 = time.perf_counter()
-    ctl, calib = make_drive(spec, opts, spec.seed)
+    ctl, calib = make_drive(spec, opts)
     trial = Trial(spec, None)
     perception = None
     if isinstance(ctl, ExoController):

@@ -546,14 +546,10 @@ class _Builder:
                     j[i[f"shoulder_flexion_{side}"]] -= amp * math.radians(12.0) * math.sin(p)
             # pelvis height drops with the knees a little, leans forward a little
             z = local0[1] - amp * 0.015 * self.kin.subject.height_m * (1 - math.cos(2 * phi)) / 2
-            cy, sy = math.cos(yaw), math.sin(yaw)
-            self.stance = (x0 + cy * s, y0 + sy * s, yaw)
-            saved = self.stance
-            self.stance = (x0, y0, yaw)
+            # samples are emitted in the starting stance frame, ``s`` metres along its heading
             self._emit(
                 np.array([s + local0[0], z, local0[2] + amp * math.radians(3.0)]), j, "walk", target
             )
-            self.stance = saved
         self.stance = (to_xy[0], to_xy[1], yaw)
 
     def turn(self, to_yaw: float, target) -> None:
