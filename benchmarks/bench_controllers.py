@@ -17,12 +17,18 @@ def _per_call_us(fn, n: int) -> float:
 
 
 def run(*, steps: int = 5000) -> dict:
-    from controllers.cascade import ExoController
-    from controllers.imu import ImuConfig
-    from controllers.sea import SeaController
-    from controllers.testbench import SeaRig, bandwidth_hz, half_sine, lifting_hip_angle, sea_bench
-    from sim.anthropometry import Subject
-    from sim.scene import SceneConfig, build_model
+    from exolift.controllers.cascade import ExoController
+    from exolift.controllers.imu import ImuConfig
+    from exolift.controllers.sea import SeaController
+    from exolift.controllers.testbench import (
+        SeaRig,
+        bandwidth_hz,
+        half_sine,
+        lifting_hip_angle,
+        sea_bench,
+    )
+    from exolift.sim.anthropometry import Subject
+    from exolift.sim.scene import SceneConfig, build_model
 
     model, _ = build_model(Subject(1.76, 72.0), SceneConfig(boxes=()))
     data = mujoco.MjData(model)

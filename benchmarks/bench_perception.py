@@ -31,13 +31,13 @@ def run(frames: int = 30, threads: int = 1) -> dict:
     import numpy as np
     import torch
 
-    from perception.classifier import geom_features
-    from perception.dataset import crop_square
-    from perception.models import load_models
-    from perception.selection import select
-    from perception.sensors import HipSensors, median_depth_in_box
-    from sim.anthropometry import Subject
-    from sim.scene import build_model
+    from exolift.perception.classifier import geom_features
+    from exolift.perception.dataset import crop_square
+    from exolift.perception.models import load_models
+    from exolift.perception.selection import select
+    from exolift.perception.sensors import HipSensors, median_depth_in_box
+    from exolift.sim.anthropometry import Subject
+    from exolift.sim.scene import build_model
 
     torch.set_num_threads(threads)
     model, _ = build_model(Subject(height_m=1.76, mass_kg=72.0))

@@ -32,8 +32,8 @@ def cmu_humanoid() -> mujoco.MjModel:
 
 
 def run(*, seconds: float = 2.0) -> dict:
-    from sim.anthropometry import Subject
-    from sim.scene import SceneConfig, build_model
+    from exolift.sim.anthropometry import Subject
+    from exolift.sim.scene import SceneConfig, build_model
 
     models = {
         "scene_full": build_model(Subject(1.76, 72.0), SceneConfig())[0],

@@ -15,9 +15,9 @@ import numpy as np
 
 
 def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
-    from experiments.run_trial import ControllerDrive, TrialOptions, analyse, make_drive
-    from experiments.trial import Trial, TrialSpec
-    from sim.motion import MotionParams
+    from exolift.experiments.run_trial import ControllerDrive, TrialOptions, analyse, make_drive
+    from exolift.experiments.trial import Trial, TrialSpec
+    from exolift.sim.motion import MotionParams
 
     cycles = 7 if duration_s >= 30.0 else max(1, int((duration_s - 4.5) / 3.43))
     spec = TrialSpec(

@@ -18,11 +18,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def run(*, fps: float = 30.0, size: tuple[int, int] = (640, 480)) -> dict:
-    from experiments.rerun_log import write_rrd
-    from experiments.run_trial import TrialOptions, run_trial
-    from experiments.trial import TrialSpec
-    from experiments.video import write_video
-    from sim.motion import MotionParams
+    from exolift.experiments.rerun_log import write_rrd
+    from exolift.experiments.run_trial import TrialOptions, run_trial
+    from exolift.experiments.trial import TrialSpec
+    from exolift.experiments.video import write_video
+    from exolift.sim.motion import MotionParams
 
     motion = MotionParams(cycles=1, duration_s=8.0)
     spec = TrialSpec(protocol="baseline", condition="low", payload_kg=10.0, motion=motion)

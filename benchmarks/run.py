@@ -6,15 +6,15 @@ import json
 import platform
 from pathlib import Path
 
-from benchmarks import bench_physics, bench_static_opt
+from exolift.benchmarks import bench_physics, bench_static_opt
 
 #: The further benchmarks, each ``run() -> dict``; printed as they come.
 EXTRA = (
-    ("trial", "benchmarks.bench_trial", "closed-loop 30 s baseline trial vs raw mj_step"),
-    ("controllers", "benchmarks.bench_controllers", "controller cascade step cost"),
-    ("perception", "benchmarks.bench_perception", "hip camera rendering and inference"),
-    ("video", "benchmarks.bench_video", "trial video frames per second"),
-    ("gym", "benchmarks.bench_gym", "Gymnasium Lift-v0 steps per second"),
+    ("trial", "exolift.benchmarks.bench_trial", "closed-loop 30 s baseline trial vs raw mj_step"),
+    ("controllers", "exolift.benchmarks.bench_controllers", "controller cascade step cost"),
+    ("perception", "exolift.benchmarks.bench_perception", "hip camera rendering and inference"),
+    ("video", "exolift.benchmarks.bench_video", "trial video frames per second"),
+    ("gym", "exolift.benchmarks.bench_gym", "Gymnasium Lift-v0 steps per second"),
 )
 
 

@@ -26,13 +26,19 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from controllers.estimation import COMPLEMENTARY_ALPHA, DERIVATIVE_TAU_S, TrunkEstimator
-from controllers.imu import ImuConfig, ImuModel
-from controllers.law import AdaptivePolicy, LawParams, PayloadGains, StaticPolicy, assistance_torque
-from controllers.rates import Rates
-from controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
-from controllers.sea import LIMIT_NAMES, MotorParams, SeaController, SeaGains, SeaParams
-from sim.errors import ExoliftError
+from exolift.controllers.estimation import COMPLEMENTARY_ALPHA, DERIVATIVE_TAU_S, TrunkEstimator
+from exolift.controllers.imu import ImuConfig, ImuModel
+from exolift.controllers.law import (
+    AdaptivePolicy,
+    LawParams,
+    PayloadGains,
+    StaticPolicy,
+    assistance_torque,
+)
+from exolift.controllers.rates import Rates
+from exolift.controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
+from exolift.controllers.sea import LIMIT_NAMES, MotorParams, SeaController, SeaGains, SeaParams
+from exolift.errors import ExoliftError
 
 ABLATIONS = ("dob", "velocity_term", "payload_gain", "sea")
 #: Columns of :meth:`ExoController.log_arrays` (the contract's controller columns, then extras).

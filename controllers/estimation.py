@@ -15,7 +15,8 @@
 
 from __future__ import annotations
 
-from controllers.imu import SAGITTAL_AXIS, SAGITTAL_SIGN, tilt_from_accel
+from exolift.controllers.imu import SAGITTAL_AXIS, SAGITTAL_SIGN, tilt_from_accel
+from exolift.errors import InvalidInputError
 
 COMPLEMENTARY_ALPHA = 0.98
 DERIVATIVE_TAU_S = 0.3
@@ -26,7 +27,7 @@ def filtered_derivative_coeffs(
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     """(b, a) of the Tustin discretisation of ``s / (tau s + 1)`` at period ``dt_s``."""
     if not (tau_s > 0 and dt_s > 0):
-        raise ValueError("tau_s and dt_s must be positive")
+        raise InvalidInputError("tau_s and dt_s must be positive")
     den = 2.0 * tau_s + dt_s
     b0 = 2.0 / den
     return (b0, -b0), (1.0, (dt_s - 2.0 * tau_s) / den)
@@ -59,7 +60,7 @@ class ComplementaryFilter:
 
     def __init__(self, alpha: float = COMPLEMENTARY_ALPHA, dt_s: float = 0.01) -> None:
         if not 0.0 <= alpha < 1.0:
-            raise ValueError(f"complementary filter alpha={alpha!r} must be in [0, 1)")
+            raise InvalidInputError(f"complementary filter alpha={alpha!r} must be in [0, 1)")
         self.alpha, self.dt_s = float(alpha), float(dt_s)
         self.reset()
 

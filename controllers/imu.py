@@ -23,6 +23,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from exolift.errors import InvalidInputError
+
 #: Index of the gyro/accelerometer axis about which sagittal trunk rotation happens, and its sign.
 SAGITTAL_AXIS = 1
 SAGITTAL_SIGN = 1.0
@@ -61,9 +63,9 @@ class ImuConfig:
         for name, value in asdict(self).items():
             values = value if isinstance(value, tuple) else (value,)
             if not all(math.isfinite(v) for v in values):
-                raise ValueError(f"ImuConfig.{name}={value!r} must be finite")
+                raise InvalidInputError(f"ImuConfig.{name}={value!r} must be finite")
             if not isinstance(value, tuple) and value < 0:
-                raise ValueError(f"ImuConfig.{name}={value!r} must be >= 0")
+                raise InvalidInputError(f"ImuConfig.{name}={value!r} must be >= 0")
 
     @classmethod
     def ideal(cls) -> ImuConfig:
@@ -89,7 +91,7 @@ class ImuModel:
 
     def __init__(self, config: ImuConfig, *, rate_hz: float, rng: np.random.Generator) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError(f"IMU rate_hz={rate_hz!r} must be positive")
+            raise InvalidInputError(f"IMU rate_hz={rate_hz!r} must be positive")
         self.config = config
         self.rate_hz = float(rate_hz)
         self.rng = rng

@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError, InvalidInputError
 
 LEVELS = ("light", "medium", "heavy")
 #: Calibration targets (Nm, peak hip torque): mean, std of the paper's low / strong levels.
@@ -54,12 +54,12 @@ class LawParams:
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
             if not math.isfinite(value):
-                raise ValueError(f"LawParams.{name}={value!r} must be finite")
+                raise InvalidInputError(f"LawParams.{name}={value!r} must be finite")
         for name in ("omega_e", "a_e", "eps"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"LawParams.{name} must be positive")
+                raise InvalidInputError(f"LawParams.{name} must be positive")
         if self.k_v < 0 or self.alpha_e < 0:
-            raise ValueError("LawParams.k_v and alpha_e must be >= 0")
+            raise InvalidInputError("LawParams.k_v and alpha_e must be >= 0")
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -130,7 +130,7 @@ class PayloadGains:
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
             if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"k_pyl {name}={value!r} must be finite and >= 0")
+                raise InvalidInputError(f"k_pyl {name}={value!r} must be finite and >= 0")
 
     def level(self, name: str) -> float:
         if name not in LEVELS:

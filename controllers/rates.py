@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
 
 MIN_SEA_HZ = 1000.0
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+from exolift.errors import InvalidInputError
+
 
 @dataclass(frozen=True)
 class SafetyLimits:
@@ -31,7 +33,7 @@ class SafetyLimits:
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"SafetyLimits.{name}={value!r} must be a positive number")
+                raise InvalidInputError(f"SafetyLimits.{name}={value!r} must be a positive number")
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-from sim.exo import (
+from exolift.sim.exo import (
     GEAR_RATIO,
     MAX_CURRENT_A,
     MAX_MOTOR_SPEED_RAD_S,

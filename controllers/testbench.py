@@ -11,8 +11,8 @@ import math
 import mujoco
 import numpy as np
 
-from sim.anthropometry import Subject
-from sim.exo import ExoConfig, exo_spec
+from exolift.sim.anthropometry import Subject
+from exolift.sim.exo import ExoConfig, exo_spec
 
 
 def sea_bench(

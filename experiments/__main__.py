@@ -1,3 +1,5 @@
-from experiments.cli import main
+"""``python -m exolift.experiments``: the command line (same as ``python -m exolift``)."""
+
+from exolift.experiments.cli import main
 
 raise SystemExit(main())

@@ -26,7 +26,7 @@ import os
 from collections.abc import Callable
 from typing import Any
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
 
 BACKENDS = ("local", "ray")
 

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.backends import Backend
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
+from exolift.experiments.backends import Backend
 
 FORMAT = 1
 PROTOCOLS = ("baseline", "validation")
@@ -94,7 +94,7 @@ class CampaignDesign:
             raise CampaignError("--design fractional applies to the baseline protocol only")
         if not isinstance(self.subjects, int) or self.subjects < 1:
             raise CampaignError(f"--subjects must be at least 1, got {self.subjects}")
-        from experiments.run_trial import PERCEPTION_MODES
+        from exolift.experiments.run_trial import PERCEPTION_MODES
 
         if self.perception not in PERCEPTION_MODES:
             raise CampaignError(
@@ -111,7 +111,7 @@ class CampaignDesign:
 
     def motion(self):
         """The trials' :class:`sim.motion.MotionParams`."""
-        from sim.motion import MotionParams
+        from exolift.sim.motion import MotionParams
 
         kw = {}
         if self.duration_s is not None:
@@ -203,9 +203,9 @@ def preflight(design: CampaignDesign) -> None:
     if design.protocol != "baseline":
         design.motion()
         return
-    from experiments.cohort import virtual_subject
-    from sim.boxes import load_catalogue
-    from sim.motion import baseline_reference
+    from exolift.experiments.cohort import virtual_subject
+    from exolift.sim.boxes import load_catalogue
+    from exolift.sim.motion import baseline_reference
 
     cat = load_catalogue()
     types, _ = cat.split(held_out=False)
@@ -230,16 +230,16 @@ def one_line(exc: BaseException) -> str:
 
 def default_trial_fn(spec, opts):
     """The real trial (:func:`experiments.run_trial.run_trial`)."""
-    from experiments.run_trial import run_trial
+    from exolift.experiments.run_trial import run_trial
 
     return run_trial(spec, opts)
 
 
 def task_spec(task: dict, design: dict):
     """The :class:`TrialSpec` and :class:`TrialOptions` of a planned trial."""
-    from experiments.cohort import virtual_subject
-    from experiments.run_trial import TrialOptions
-    from experiments.trial import TrialSpec
+    from exolift.experiments.cohort import virtual_subject
+    from exolift.experiments.run_trial import TrialOptions
+    from exolift.experiments.trial import TrialSpec
 
     d = CampaignDesign.from_dict(design)
     motion = d.motion()
@@ -271,7 +271,7 @@ def execute_trial(
     t0 = time.perf_counter()
     tid = task["trial_id"]
     try:
-        from experiments.run_trial import write_trial
+        from exolift.experiments.run_trial import write_trial
 
         spec, opts = task_spec(task, design)
         run = (trial_fn or default_trial_fn)(spec, opts)
@@ -302,7 +302,7 @@ def execute_trial(
 
 def write_files_atomic(out: Path, files: dict[str, bytes]) -> None:
     """A trial folder from shipped files, atomically (the same layout a worker writes)."""
-    from experiments.io import atomic_dir
+    from exolift.experiments.io import atomic_dir
 
     with atomic_dir(out) as tmp:
         for name, data in files.items():
@@ -473,7 +473,7 @@ def run_campaign(
     (an analysis error is reported in the outcome, the trial folders stay).
     ``stop_after``: stop submitting after that many trials finished (for tests of resume).
     """
-    from experiments.progress import Progress
+    from exolift.experiments.progress import Progress
 
     out = Path(out)
     t0 = time.perf_counter()
@@ -790,8 +790,8 @@ def build_results(out: str | Path) -> list[Path]:
     complete trial folders; rows without a no_exo reference are dropped (reported)."""
     import pandas as pd
 
-    from experiments.analysis import stats
-    from experiments.analysis.report import _write_parquet_atomic
+    from exolift.experiments.analysis import stats
+    from exolift.experiments.analysis.report import _write_parquet_atomic
 
     out = Path(out)
     rows, decs = [], []
@@ -846,7 +846,7 @@ def build_and_analyse(
 ) -> list[Path]:
     """results.parquet (rebuilt, or only if missing with ``rebuild=False``), then
     ``analyse_campaign`` and ``write_report``."""
-    from experiments.analysis.report import analyse_campaign, write_report
+    from exolift.experiments.analysis.report import analyse_campaign, write_report
 
     out = Path(out)
     if seed is None:

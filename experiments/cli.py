@@ -1,4 +1,4 @@
-"""The ``exolift`` command line (also ``python -m experiments``)."""
+"""The ``exolift`` command line (also ``python -m exolift``)."""
 
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ def _add_model(sub) -> None:
 
 
 def _run_model(args) -> int:
-    from experiments.model_cmd import write_model
-    from sim.anthropometry import Subject
+    from exolift.experiments.model_cmd import write_model
+    from exolift.sim.anthropometry import Subject
 
     subject = Subject(height_m=args.height_m, mass_kg=args.mass_kg)
     files = write_model(subject=subject, out=args.out, exo=not args.no_exo, boxes=not args.no_boxes)
@@ -82,10 +82,10 @@ def _add_trial(sub) -> None:
 def _run_trial(args) -> int:
     from dataclasses import replace
 
-    from experiments.cohort import MEAN_SUBJECT, virtual_subject
-    from experiments.progress import Progress
-    from experiments.run_trial import TrialOptions, load_config, run_trial, write_trial
-    from experiments.trial import TrialError, TrialSpec
+    from exolift.experiments.cohort import MEAN_SUBJECT, virtual_subject
+    from exolift.experiments.progress import Progress
+    from exolift.experiments.run_trial import TrialOptions, load_config, run_trial, write_trial
+    from exolift.experiments.trial import TrialError, TrialSpec
 
     opts = load_config(args.config) if args.config else TrialOptions()
     changes = {}
@@ -140,11 +140,11 @@ def _run_trial(args) -> int:
 def _extras(opts):
     def write(tmp, run):
         if opts.video:
-            from experiments.video import write_video
+            from exolift.experiments.video import write_video
 
             write_video(tmp / "video.mp4", run, fps=opts.video_fps, size=opts.video_size)
         if opts.rerun:
-            from experiments.rerun_log import write_rrd
+            from exolift.experiments.rerun_log import write_rrd
 
             write_rrd(tmp / "trial.rrd", run)
 
@@ -170,7 +170,7 @@ def _add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
-    from experiments.demo import run_demo
+    from exolift.experiments.demo import run_demo
 
     info = run_demo(
         args.out,
@@ -204,7 +204,7 @@ def _add_bench(sub) -> None:
 
 
 def _run_bench(args) -> int:
-    from benchmarks.run import main as bench_main
+    from exolift.benchmarks.run import main as bench_main
 
     return bench_main(out=args.out)
 
@@ -292,8 +292,8 @@ def _add_campaign(sub) -> None:
 
 
 def _run_campaign(args) -> int:
-    from experiments.backends import make_backend
-    from experiments.campaign import CampaignDesign, build_results, run_campaign
+    from exolift.experiments.backends import make_backend
+    from exolift.experiments.campaign import CampaignDesign, build_results, run_campaign
 
     design = CampaignDesign(
         protocol=args.protocol,
@@ -309,7 +309,7 @@ def _run_campaign(args) -> int:
     )
     workers = args.workers
     if workers is not None and workers < 1:
-        from experiments.backends import BackendError
+        from exolift.experiments.backends import BackendError
 
         raise BackendError(f"--workers must be at least 1, got {workers}")
     with make_backend(args.backend, workers, ray_address=args.ray_address) as backend:
@@ -358,7 +358,7 @@ def _add_report(sub) -> None:
 
 
 def _run_report(args) -> int:
-    from experiments.campaign import CampaignError, build_and_analyse
+    from exolift.experiments.campaign import CampaignError, build_and_analyse
 
     if not args.dir.is_dir():
         raise CampaignError(f"{args.dir} is not a folder; pass a campaign folder")
@@ -368,15 +368,18 @@ def _run_report(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from exolift import __version__
+
     parser = argparse.ArgumentParser(
         prog="exolift",
         description="A MuJoCo testbed for active back-support exoskeletons.",
     )
+    parser.add_argument("--version", action="version", version=f"exolift {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_demo(sub)
     _add_model(sub)
     _add_trial(sub)
-    from perception.cli import add_parser as _add_perception
+    from exolift.perception.cli import add_parser as _add_perception
 
     _add_perception(sub)
     _add_bench(sub)
@@ -389,21 +392,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sim.anthropometry import SubjectError
-    from sim.boxes import CatalogueError, UnknownBoxTypeError, UnknownLayoutError
-    from sim.errors import ExoliftError
-    from sim.paths import MissingAssetError
+    from exolift.errors import ExoliftError
 
     try:
         return args.func(args)
-    except (
-        ExoliftError,
-        SubjectError,
-        MissingAssetError,
-        UnknownBoxTypeError,
-        UnknownLayoutError,
-        CatalogueError,
-    ) as exc:
+    except ExoliftError as exc:
         print(f"exolift: error: {exc}", file=sys.stderr)
         return 2
 

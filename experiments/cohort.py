@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.anthropometry import Subject
+from exolift.errors import InvalidInputError
+from exolift.sim.anthropometry import Subject
 
 HEIGHT_M = (1.760, 0.053)
 MASS_KG = (72.0, 8.2)
@@ -21,7 +22,7 @@ MEAN_SUBJECT = Subject(height_m=HEIGHT_M[0], mass_kg=MASS_KG[0], id="mean")
 def virtual_subject(n: int, *, cohort_seed: int = 0) -> Subject:
     """Subject ``n`` (0, 1, ...) of the cohort with seed ``cohort_seed``."""
     if n < 0:
-        raise ValueError(f"subject number must be >= 0, got {n}")
+        raise InvalidInputError(f"subject number must be >= 0, got {n}")
     rng = np.random.default_rng([cohort_seed, n, 17])
     h = float(np.clip(rng.normal(*HEIGHT_M), *HEIGHT_LIMITS_M))
     m = float(np.clip(rng.normal(*MASS_KG), *MASS_LIMITS_KG))

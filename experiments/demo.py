@@ -34,8 +34,8 @@ def run_demo(
     """Run the demo into ``out``; returns what was made and how long it took."""
     import os
 
-    from experiments.backends import make_backend
-    from experiments.campaign import CampaignDesign, plan, run_campaign, task_spec
+    from exolift.experiments.backends import make_backend
+    from exolift.experiments.campaign import CampaignDesign, plan, run_campaign, task_spec
 
     out = Path(out)
     t0 = time.perf_counter()
@@ -49,8 +49,8 @@ def run_demo(
     made = {"campaign": str(out), "report": str(out / "report.md")}
     video_s = None
     if video and outcome.ok:
-        from experiments.run_trial import run_trial
-        from experiments.video import write_video
+        from exolift.experiments.run_trial import run_trial
+        from exolift.experiments.video import write_video
 
         task = next(t for t in plan(design) if t.trial_id == VIDEO_TRIAL)
         spec, opts = task_spec(task.to_dict(), design.to_dict())

@@ -34,6 +34,8 @@ import pandas as pd
 from scipy import signal
 from scipy.ndimage import uniform_filter1d
 
+from exolift.errors import InvalidInputError
+
 #: Sampling rate of the paper's Delsys Trigno EMG (Hz).
 EMG_RATE_HZ = 2150.0
 
@@ -70,27 +72,31 @@ class EmgProcessing:
     def __post_init__(self) -> None:
         rate = float(self.rate_hz)
         if not (math.isfinite(rate) and rate > 0.0):
-            raise ValueError(f"EmgProcessing: rate_hz must be a positive number, got {rate!r}")
+            raise InvalidInputError(
+                f"EmgProcessing: rate_hz must be a positive number, got {rate!r}"
+            )
         try:
             low, high = (float(f) for f in self.band_hz)
         except (TypeError, ValueError):
-            raise ValueError(
+            raise InvalidInputError(
                 f"EmgProcessing: band_hz must be two numbers (low_hz, high_hz), got "
                 f"{self.band_hz!r}"
             ) from None
         nyquist = rate / 2.0
         if not (0.0 < low < high < nyquist):
-            raise ValueError(
+            raise InvalidInputError(
                 f"EmgProcessing: band_hz=({low:g}, {high:g}) Hz must satisfy 0 < low < high < "
                 f"Nyquist = rate_hz/2 = {nyquist:g} Hz; lower the upper corner below {nyquist:g} "
                 f"Hz or record at a rate above {2.0 * high:g} Hz"
             )
         if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 1:
-            raise ValueError(f"EmgProcessing: order must be an integer >= 1, got {self.order!r}")
+            raise InvalidInputError(
+                f"EmgProcessing: order must be an integer >= 1, got {self.order!r}"
+            )
         window = float(self.rms_window_s)
         n_window = round(window * rate) if math.isfinite(window) else 0
         if n_window < 2:
-            raise ValueError(
+            raise InvalidInputError(
                 f"EmgProcessing: rms_window_s={window!r} s spans {n_window} sample(s) at "
                 f"{rate:g} Hz; the RMS window needs >= 2 samples, use rms_window_s >= "
                 f"{1.5 / rate:.3g} s (the paper uses 0.2 s)"
@@ -150,13 +156,15 @@ def bandpass_sos(*, processing: EmgProcessing = DEFAULT_PROCESSING) -> np.ndarra
 def _as_signal(x: np.ndarray, name: str) -> np.ndarray:
     arr = np.asarray(x, dtype=float)
     if arr.ndim not in (1, 2):
-        raise ValueError(
+        raise InvalidInputError(
             f"{name} must have shape (n_samples,) or (n_samples, n_muscles), got {arr.shape}"
         )
     if arr.shape[0] == 0:
-        raise ValueError(f"{name} is empty; pass at least one sample")
+        raise InvalidInputError(f"{name} is empty; pass at least one sample")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or infinite values; clean or interpolate them first")
+        raise InvalidInputError(
+            f"{name} contains NaN or infinite values; clean or interpolate them first"
+        )
     return arr
 
 
@@ -187,7 +195,7 @@ def bandpass(x: np.ndarray, *, processing: EmgProcessing = DEFAULT_PROCESSING) -
     sos = bandpass_sos(processing=processing)
     padlen = _padlen(sos)
     if arr.shape[0] <= padlen:
-        raise ValueError(
+        raise InvalidInputError(
             f"EMG record of {arr.shape[0]} samples is too short for the band-pass filter; it "
             f"needs more than {padlen} samples ({padlen / processing.rate_hz * 1e3:.1f} ms at "
             f"{processing.rate_hz:g} Hz)"
@@ -239,7 +247,7 @@ def process(raw: np.ndarray, *, processing: EmgProcessing = DEFAULT_PROCESSING) 
     arr = _as_signal(raw, "EMG")
     n, w = arr.shape[0], processing.window_samples
     if n < w:
-        raise ValueError(
+        raise InvalidInputError(
             f"EMG record of {n} samples is shorter than the RMS window ({w} samples = "
             f"{processing.rms_window_s:g} s at {processing.rate_hz:g} Hz); pass a longer record"
         )
@@ -250,7 +258,7 @@ def _mvc_peaks(envelope: np.ndarray, processing: EmgProcessing) -> np.ndarray:
     w = processing.window_samples
     n = envelope.shape[0]
     if n <= 2 * w:
-        raise ValueError(
+        raise InvalidInputError(
             f"MVC recording of {n} samples is too short: the peak is taken more than one RMS "
             f"window ({w} samples) from either end, so it needs > {2 * w} samples "
             f"({2 * w / processing.rate_hz:g} s at {processing.rate_hz:g} Hz); record a few seconds"
@@ -284,7 +292,7 @@ def mvc_from_recording(
     peak = _mvc_peaks(process(raw_mvc, processing=processing), processing)
     if np.any(peak <= 0.0):
         flat = np.flatnonzero(np.atleast_1d(peak) <= 0.0).tolist()
-        raise ValueError(
+        raise InvalidInputError(
             f"MVC recording has a zero processed peak (flat channel(s) {flat}); record a real "
             "maximum voluntary contraction"
         )
@@ -308,9 +316,11 @@ def normalise(envelope: np.ndarray, mvc: float | np.ndarray) -> np.ndarray:
     env = np.asarray(envelope, dtype=float)
     ref = np.asarray(mvc, dtype=float)
     if not np.all(np.isfinite(ref) & (ref > 0.0)):
-        raise ValueError(f"MVC must be positive and finite, got {mvc!r}; check the MVC recording")
+        raise InvalidInputError(
+            f"MVC must be positive and finite, got {mvc!r}; check the MVC recording"
+        )
     if ref.ndim > 1 or (ref.ndim == 1 and (env.ndim != 2 or ref.shape[0] != env.shape[1])):
-        raise ValueError(
+        raise InvalidInputError(
             f"MVC of shape {ref.shape} does not match the envelope of shape {env.shape}; pass a "
             f"scalar or one value per muscle (column)"
         )
@@ -321,7 +331,7 @@ def _cycle_mask(
     n: int, rate_hz: float, cycles: Sequence[tuple[float, float]], t0_s: float
 ) -> np.ndarray:
     if len(cycles) == 0:
-        raise ValueError(
+        raise InvalidInputError(
             "cycles is empty; pass at least one (onset_s, end_s) interval, or cycles=None for "
             "the whole trial"
         )
@@ -330,10 +340,12 @@ def _cycle_mask(
     for k, cycle in enumerate(cycles):
         onset, end = (float(v) for v in cycle)
         if not (math.isfinite(onset) and math.isfinite(end) and onset < end):
-            raise ValueError(f"cycle {k} = ({onset!r}, {end!r}) s: need finite onset_s < end_s")
+            raise InvalidInputError(
+                f"cycle {k} = ({onset!r}, {end!r}) s: need finite onset_s < end_s"
+            )
         inside = (t >= onset) & (t < end)
         if not inside.any():
-            raise ValueError(
+            raise InvalidInputError(
                 f"cycle {k} = ({onset:g}, {end:g}) s holds no samples of the record "
                 f"({t[0]:g} to {t[-1]:g} s); check the cycle times and t0_s"
             )
@@ -367,14 +379,14 @@ def summarise(
     """
     env = _as_signal(envelope_normalised, "envelope")
     if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-        raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        raise InvalidInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
     if cycles is not None:
         env = env[_cycle_mask(env.shape[0], rate_hz, cycles, float(t0_s))]
     if env.ndim == 1:
         return EmgSummary(mean=float(env.mean()), peak=float(env.max()))
     keys = list(range(env.shape[1])) if names is None else list(names)
     if len(keys) != env.shape[1]:
-        raise ValueError(f"{len(keys)} names given for {env.shape[1]} envelope columns")
+        raise InvalidInputError(f"{len(keys)} names given for {env.shape[1]} envelope columns")
     means, peaks = env.mean(axis=0), env.max(axis=0)
     return {
         k: EmgSummary(mean=float(m), peak=float(p))
@@ -433,16 +445,16 @@ def synthesize_emg(
     """
     act = _as_signal(activation, "activation")
     if act.shape[0] < 2:
-        raise ValueError("activation needs at least 2 samples to span a time interval")
+        raise InvalidInputError("activation needs at least 2 samples to span a time interval")
     if act.min() < 0.0 or act.max() > 1.0:
-        raise ValueError(
+        raise InvalidInputError(
             f"activation must lie in [0, 1], got values in [{act.min():g}, {act.max():g}]; "
             "clip or rescale it"
         )
     if not (math.isfinite(activation_rate_hz) and activation_rate_hz > 0.0):
-        raise ValueError(f"activation_rate_hz must be positive, got {activation_rate_hz!r}")
+        raise InvalidInputError(f"activation_rate_hz must be positive, got {activation_rate_hz!r}")
     if not (math.isfinite(noise_floor) and noise_floor >= 0.0):
-        raise ValueError(f"noise_floor must be >= 0, got {noise_floor!r}")
+        raise InvalidInputError(f"noise_floor must be >= 0, got {noise_floor!r}")
     settings = EmgProcessing(rate_hz=rate_hz, band_hz=band_hz)  # validates the band
     gen = np.random.default_rng(rng)
 
@@ -488,12 +500,12 @@ def simulated_mvc(
         The MVC (dimensionless, the unit of :func:`synthesize_emg`).
     """
     if not math.isclose(rate_hz, processing.rate_hz, rel_tol=1e-9):
-        raise ValueError(
+        raise InvalidInputError(
             f"rate_hz={rate_hz:g} Hz differs from processing.rate_hz={processing.rate_hz:g} Hz; "
             "pass processing=EmgProcessing(rate_hz=...) with the same rate"
         )
     if not (math.isfinite(duration_s) and duration_s > 0.0):
-        raise ValueError(f"duration_s must be positive, got {duration_s!r}")
+        raise InvalidInputError(f"duration_s must be positive, got {duration_s!r}")
     raw = synthesize_emg(
         np.ones(2), 1.0 / duration_s, rng=rng, rate_hz=rate_hz, band_hz=processing.band_hz
     )
@@ -529,32 +541,38 @@ def read_emg_csv(
         with open(path, newline="") as fh:
             rows = list(csv.reader(fh))
     except OSError as err:
-        raise ValueError(f"{path}: cannot read the EMG CSV ({err.strerror})") from None
+        raise InvalidInputError(f"{path}: cannot read the EMG CSV ({err.strerror})") from None
     rows = [r for r in rows if any(c.strip() for c in r)]  # blank lines carry nothing
     if not rows:
-        raise ValueError(f"{path}: empty file; write a header row 'time_s,<muscle>,...' and data")
+        raise InvalidInputError(
+            f"{path}: empty file; write a header row 'time_s,<muscle>,...' and data"
+        )
     header = [c.strip() for c in rows[0]]
     if not header or header[0] != TIME_COLUMN:
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: the first column must be named '{TIME_COLUMN}', got "
             f"'{header[0] if header else ''}'; write the header 'time_s,<muscle>,...'"
         )
     if len(header) < 2:
-        raise ValueError(f"{path}: no muscle columns; add one column per muscle after time_s")
+        raise InvalidInputError(
+            f"{path}: no muscle columns; add one column per muscle after time_s"
+        )
     for j, name in enumerate(header):
         if not name:
-            raise ValueError(f"{path}: column {j + 1} has an empty name; name every column")
+            raise InvalidInputError(f"{path}: column {j + 1} has an empty name; name every column")
         if header.index(name) != j:
-            raise ValueError(f"{path}: column '{name}' appears twice; give each muscle one column")
+            raise InvalidInputError(
+                f"{path}: column '{name}' appears twice; give each muscle one column"
+            )
     data = rows[1:]
     if len(data) < 2:
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: {len(data)} data row(s); an EMG record needs at least 2 rows (and in "
             "practice a few seconds)"
         )
     for i, row in enumerate(data):
         if len(row) != len(header):
-            raise ValueError(
+            raise InvalidInputError(
                 f"{path}: row {i + 1} (line {i + 2}) has {len(row)} cells, the header has "
                 f"{len(header)}; write one value per column"
             )
@@ -573,7 +591,7 @@ def read_emg_csv(
                 problem = "is infinite"
             else:
                 problem = f"is not a number ({cell!r})"
-            raise ValueError(
+            raise InvalidInputError(
                 f"{path}: column '{name}', row {i + 1} (line {i + 2}) {problem}; every cell must "
                 "be a finite number (interpolate or drop bad samples)"
             )
@@ -583,7 +601,7 @@ def read_emg_csv(
     dt = np.diff(time)
     if np.any(dt <= 0.0):
         i = int(np.argmax(dt <= 0.0)) + 1
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: time_s does not increase at row {i + 1} (line {i + 2}): {time[i - 1]:.9g} "
             f"-> {time[i]:.9g} s; sort the rows and remove duplicate time stamps"
         )
@@ -591,14 +609,14 @@ def read_emg_csv(
     off = np.abs(dt - mean_dt) > UNIFORM_TOLERANCE * mean_dt
     if off.any():
         i = int(np.argmax(off)) + 1
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: time_s is not uniformly sampled at row {i + 1} (line {i + 2}): step "
             f"{dt[i - 1]:.6g} s vs mean {mean_dt:.6g} s (> {UNIFORM_TOLERANCE:.0%} off); "
             "resample to a uniform rate, fill gaps, and write time_s with >= 6 decimals"
         )
     rate_hz = 1.0 / mean_dt
     if rate_hz <= 2.0 * high_hz:
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: sampling rate {rate_hz:.6g} Hz (from time_s) is too low; it must exceed "
             f"2 x {high_hz:g} Hz = {2.0 * high_hz:g} Hz for the band-pass, record at >= 2 kHz "
             f"(the paper: {EMG_RATE_HZ:g} Hz)"
@@ -615,7 +633,7 @@ def _processed_channels(
     try:
         envelope = process(raw, processing=settings)
     except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
+        raise InvalidInputError(f"{path}: {err}") from None
     return frame, rate_hz, settings, envelope
 
 
@@ -637,11 +655,11 @@ def mvc_from_csv(path: str | Path, *, processing: EmgProcessing | None = None) -
     try:
         peaks = _mvc_peaks(envelope, settings)
     except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
+        raise InvalidInputError(f"{path}: {err}") from None
     names = list(frame.columns[1:])
     for name, peak in zip(names, peaks, strict=True):
         if not peak > 0.0:
-            raise ValueError(
+            raise InvalidInputError(
                 f"{path}: MVC column '{name}' is flat (zero processed peak); record a real "
                 "maximum voluntary contraction for this muscle"
             )
@@ -685,7 +703,7 @@ def process_emg_csv(
         reference = dict(mvc)
     missing = [n for n in names if n not in reference]
     if missing:
-        raise ValueError(
+        raise InvalidInputError(
             f"{source} has no MVC for muscle(s) {', '.join(missing)} of {path}; add "
             f"{'those columns' if isinstance(mvc, str | Path) else 'those keys'} (have: "
             f"{', '.join(map(str, reference)) or 'none'})"
@@ -693,7 +711,7 @@ def process_emg_csv(
     ref = np.array([float(reference[n]) for n in names])
     for name, value in zip(names, ref, strict=True):
         if not (math.isfinite(value) and value > 0.0):
-            raise ValueError(f"{source}: MVC of '{name}' is {value:g}; it must be positive")
+            raise InvalidInputError(f"{source}: MVC of '{name}' is {value:g}; it must be positive")
     normalised = normalise(envelope, ref)
     try:
         result = summarise(
@@ -704,5 +722,5 @@ def process_emg_csv(
             names=names,
         )
     except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
+        raise InvalidInputError(f"{path}: {err}") from None
     return result  # type: ignore[return-value]

@@ -1,7 +1,7 @@
 """``exolift/Lift-v0``: the closed-loop lifting trial as a Gymnasium environment.
 
 Importing this module registers the id (``import experiments.gym_env`` first, or
-``gymnasium.make("experiments.gym_env:exolift/Lift-v0")``, which imports it for you).
+``gymnasium.make("exolift.experiments.gym_env:exolift/Lift-v0")``, which imports it for you).
 
 One episode is one baseline-protocol trial (experiments/trial.py): the virtual subject lifts a
 box of one payload (drawn per episode from ``payloads_kg`` with the env's seed) in stoop
@@ -30,21 +30,21 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from controllers.cascade import ABLATIONS as CONTROLLER_ABLATIONS
-from controllers.cascade import ExoController
-from controllers.imu import ImuConfig
-from controllers.law import (
+from exolift.controllers.cascade import ABLATIONS as CONTROLLER_ABLATIONS
+from exolift.controllers.cascade import ExoController
+from exolift.controllers.imu import ImuConfig
+from exolift.controllers.law import (
     MEDIUM_FRACTION_BASELINE,
     Calibration,
     LawParams,
     calibrate_payload_gains,
 )
-from experiments.run_trial import DEFAULT_CONFUSION, ControllerDrive, calibration_peaks
-from experiments.trial import PAYLOADS_KG, Trial, TrialError, TrialSpec
-from sim.anthropometry import Subject
-from sim.boxes import payload_class
-from sim.errors import DivergenceError, ExoliftError
-from sim.motion import PHASES, MotionParams
+from exolift.errors import DivergenceError, ExoliftError
+from exolift.experiments.run_trial import DEFAULT_CONFUSION, ControllerDrive, calibration_peaks
+from exolift.experiments.trial import PAYLOADS_KG, Trial, TrialError, TrialSpec
+from exolift.sim.anthropometry import Subject
+from exolift.sim.boxes import payload_class
+from exolift.sim.motion import PHASES, MotionParams
 
 ENV_ID = "exolift/Lift-v0"
 ACTIONS = ("gain", "torque")
@@ -360,7 +360,7 @@ class LiftEnv(gym.Env):
         self._mg = s.mass_kg * GRAVITY
         self._rate_limit = self.ctl.limits.max_torque_rate_nm_s
         if self.effort == "activations":
-            from experiments.muscles import SO_JOINTS
+            from exolift.experiments.muscles import SO_JOINTS
 
             self._so_v = np.array([m.joint("human/" + j).dofadr[0] for j in SO_JOINTS])
 
@@ -505,8 +505,8 @@ class LiftEnv(gym.Env):
         )
 
     def _activation_cost(self) -> float:
-        from experiments.muscles import RESERVE_SCALE_NM, muscle_gains
-        from experiments.static_opt import solve
+        from exolift.experiments.muscles import RESERVE_SCALE_NM, muscle_gains
+        from exolift.experiments.static_opt import solve
 
         tr, d = self.trial, self.trial.data
         gains, passive = muscle_gains(tr.model, d.qpos[None].copy(), d.qvel[None].copy())
@@ -584,7 +584,7 @@ class LiftEnv(gym.Env):
 def register() -> None:
     """Register :data:`ENV_ID` (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="experiments.gym_env:LiftEnv")
+        gym.register(id=ENV_ID, entry_point="exolift.experiments.gym_env:LiftEnv")
 
 
 register()

@@ -8,11 +8,11 @@ from pathlib import Path
 import imageio.v3 as iio
 import mujoco
 
-from experiments.io import atomic_dir
-from sim.anthropometry import Subject
-from sim.human import SIDES
-from sim.render import render_cameras
-from sim.scene import HUMAN_PREFIX, SceneConfig, build_model
+from exolift.experiments.io import atomic_dir
+from exolift.sim.anthropometry import Subject
+from exolift.sim.human import SIDES
+from exolift.sim.render import render_cameras
+from exolift.sim.scene import HUMAN_PREFIX, SceneConfig, build_model
 
 #: Model body -> de Leva segment.
 BODY_SEGMENTS = {

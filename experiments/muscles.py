@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from experiments import emg as emg_mod
-from experiments.static_opt import solve
-from sim.human import muscle_names, tendon_jacobian
+from exolift.experiments import emg as emg_mod
+from exolift.experiments.static_opt import solve
+from exolift.sim.human import muscle_names, tendon_jacobian
 
 #: Joints with muscles across them, in the order of the static-optimisation problem.
 SO_JOINTS = (

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.cascade import CONTRACT_COLUMNS
-from experiments.video import (
+from exolift.controllers.cascade import CONTRACT_COLUMNS
+from exolift.experiments.video import (
     CLASS_COLORS,
     CLASS_NAMES,
     DETECTION_MODES,
@@ -287,7 +287,7 @@ def record_payload(payload: dict) -> dict:
     frames = 0
     has_hip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "exo/hip_rgb") >= 0
     if payload["images"] and has_hip:
-        from perception.sensors import TOF_SIZE
+        from exolift.perception.sensors import TOF_SIZE
 
         with HipView(model, detections=payload["detections"], seed=payload["seed"]) as hip:
             w, h = hip.rgb_size

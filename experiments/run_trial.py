@@ -20,9 +20,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from controllers.cascade import CONTRACT_COLUMNS, ExoController
-from controllers.imu import ImuConfig
-from controllers.law import (
+from exolift.controllers.cascade import CONTRACT_COLUMNS, ExoController
+from exolift.controllers.imu import ImuConfig
+from exolift.controllers.law import (
     MEDIUM_FRACTION_BASELINE,
     MEDIUM_FRACTION_VALIDATION,
     LawParams,
@@ -31,9 +31,9 @@ from controllers.law import (
     calibrate_payload_gains,
     policy_for_condition,
 )
-from experiments.io import atomic_dir
-from experiments.muscles import emg_proxy, solve_trial
-from experiments.trial import (
+from exolift.experiments.io import atomic_dir
+from exolift.experiments.muscles import emg_proxy, solve_trial
+from exolift.experiments.trial import (
     ExoDrive,
     PrescribedHipTorque,
     Trial,
@@ -41,10 +41,10 @@ from experiments.trial import (
     TrialResult,
     TrialSpec,
 )
-from sim.anthropometry import Subject
-from sim.boxes import load_catalogue
-from sim.human import muscle_names
-from sim.motion import MotionParams, baseline_reference
+from exolift.sim.anthropometry import Subject
+from exolift.sim.boxes import load_catalogue
+from exolift.sim.human import muscle_names
+from exolift.sim.motion import MotionParams, baseline_reference
 
 #: Muscles the paper measured (the contract's minimum).
 PAPER_MUSCLES = ("esl_l", "esl_r", "esi_l", "esi_r", "bf_l", "bf_r", "rf_l", "rf_r")
@@ -293,7 +293,7 @@ def run_trial(spec: TrialSpec, opts: TrialOptions | None = None, *, progress=Non
 
 
 def _perception(model, opts: TrialOptions, seed: int):
-    from perception import pipeline as pp
+    from exolift.perception import pipeline as pp
 
     kw = dict(
         latency_s=opts.perception_latency_s,
@@ -352,7 +352,7 @@ def analyse(result: TrialResult, opts: TrialOptions, *, calib, perception, wall0
     for i, name in enumerate(names):
         ts[f"emg_{name}"] = envelope[:, i]
     res_rms = np.sqrt(np.mean(sol.reserves_nm**2, axis=0))
-    from experiments.muscles import SO_JOINTS
+    from exolift.experiments.muscles import SO_JOINTS
 
     sea_rmse = None
     if "tau_ref_nm" in log and "sea" not in opts.ablations:
@@ -464,7 +464,7 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
 def _check_finite(summary: dict, ts: dict) -> None:
     for key in ("l5s1_moment_nm", "hip_moment_l_nm", "trunk_flexion_rad"):
         if not np.all(np.isfinite(ts[key])):
-            from sim.errors import DivergenceError
+            from exolift.errors import DivergenceError
 
             raise DivergenceError(f"non-finite {key} in the trial's results; nothing written")
 

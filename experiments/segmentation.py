@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from exolift.errors import InvalidInputError
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -39,7 +41,7 @@ def segment_lifts(
     th = np.asarray(trunk_flexion_rad, dtype=float)
     held = np.asarray(box_in_hands_kg, dtype=float) >= min_box_kg
     if not (t.shape == th.shape == held.shape) or t.ndim != 1 or t.size < 3:
-        raise ValueError(
+        raise InvalidInputError(
             "time, trunk flexion and box-in-hands must be 1-D arrays of one length >= 3"
         )
     thd = np.gradient(th, t)

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from exolift.errors import InvalidInputError
+
 
 @dataclass(frozen=True)
 class StaticOptResult:
@@ -85,21 +87,21 @@ def solve(
     A = np.asarray(gains, dtype=float)
     M = np.asarray(moments_nm, dtype=float)
     if A.ndim != 3 or M.shape != A.shape[:2]:
-        raise ValueError(
+        raise InvalidInputError(
             f"gains must be (frames, joints, muscles) and moments (frames, joints); got "
             f"{A.shape} and {M.shape}"
         )
     if not (np.isfinite(A).all() and np.isfinite(M).all()):
-        raise ValueError("gains and moments must be finite (a diverged trial?)")
+        raise InvalidInputError("gains and moments must be finite (a diverged trial?)")
     n_frames, n_joints, n = A.shape
     r0 = np.broadcast_to(np.asarray(reserve_scale_nm, dtype=float), (n_joints,))
     if (r0 <= 0).any():
-        raise ValueError("reserve_scale_nm must be positive")
+        raise InvalidInputError("reserve_scale_nm must be positive")
     w = 1.0 / r0**2  # reserve weights
     if method == "active_set":
         return _solve_active_set(A, M, w, max_iter, tol)
     if method != "newton":
-        raise ValueError(f"unknown method {method!r}")
+        raise InvalidInputError(f"unknown method {method!r}")
 
     activations = np.zeros((n_frames, n))
     iterations = 0

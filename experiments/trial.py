@@ -30,11 +30,11 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from sim.anthropometry import Subject
-from sim.boxes import BoxPlacement, load_catalogue, payload_class
-from sim.errors import DivergenceError, ExoliftError
-from sim.human import joint_names
-from sim.motion import (
+from exolift.errors import DivergenceError, ExoliftError
+from exolift.sim.anthropometry import Subject
+from exolift.sim.boxes import BoxPlacement, load_catalogue, payload_class
+from exolift.sim.human import joint_names
+from exolift.sim.motion import (
     PHASES,
     SAMPLE_HZ,
     MotionParams,
@@ -45,7 +45,7 @@ from sim.motion import (
     hold_reference,
     validation_reference,
 )
-from sim.scene import EXO_PREFIX, HUMAN_PREFIX, SceneConfig, build_spec
+from exolift.sim.scene import EXO_PREFIX, HUMAN_PREFIX, SceneConfig, build_spec
 
 PROTOCOLS = ("baseline", "validation", "hold")
 CONDITIONS = ("no_exo", "low", "medium", "strong", "static", "adaptive")

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
 
 __all__ = [
     "CLASS_NAMES",
@@ -270,21 +270,21 @@ class HipView:
         shadows: bool = False,
         rgb_size: tuple[int, int] | None = None,
     ):
-        from perception.pipeline import scene_boxes
-        from perception.sensors import HipSensors
+        from exolift.perception.pipeline import scene_boxes
+        from exolift.perception.sensors import HipSensors
 
         self.model = model
         self.boxes = scene_boxes(model)
         self.detector = None
         self.mode = detections
         if detections == "auto":
-            from perception.pipeline import default_weights_dir
+            from exolift.perception.pipeline import default_weights_dir
 
             if not (default_weights_dir() / "detector_head.pt").is_file():
                 detections = self.mode = "truth"  # no trained weights: skip importing torch
         if detections in ("auto", "detector"):
             try:
-                from perception.models import load_models
+                from exolift.perception.models import load_models
 
                 self.detector, _ = load_models()
                 self.mode = "detector"
@@ -379,8 +379,8 @@ class HipView:
 
     def detect(self, data, rgb: np.ndarray, depth: np.ndarray | None = None) -> InsetDetections:
         """Boxes in ``rgb`` (this state's frame) and the selected one."""
-        from perception.selection import select
-        from perception.sensors import median_depth_in_box
+        from exolift.perception.selection import select
+        from exolift.perception.sensors import median_depth_in_box
 
         if self.mode == "detector":
             boxes, scores = self.detector(rgb)
@@ -555,7 +555,7 @@ class _Overlay:
     """Text, torque bar, strip chart and the inset, drawn onto a rendered frame (RGB)."""
 
     def __init__(self, w: int, h: int, series: dict, fps: float, label: str) -> None:
-        from sim.motion import PHASES
+        from exolift.sim.motion import PHASES
 
         self.w, self.h = w, h
         self.series = series

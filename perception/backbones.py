@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
 
 __all__ = [
     "BackboneError",

@@ -102,7 +102,7 @@ def make_head(kind: str, channels: int = 1280) -> nn.Module:
         return CNNHead(channels)
     if kind == "attention":
         return AttentionHead(channels)
-    from perception.backbones import BackboneError
+    from exolift.perception.backbones import BackboneError
 
     raise BackboneError(f"unknown classifier head {kind!r}; use one of {', '.join(HEADS)}")
 

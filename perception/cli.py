@@ -15,7 +15,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sim.errors import ExoliftError  # noqa: E402
+from exolift.errors import ExoliftError  # noqa: E402
 
 __all__ = ["add_parser", "main"]
 
@@ -157,8 +157,8 @@ def _bar(total: int, desc: str):
 
 
 def _run_dataset(args) -> int:
-    from experiments.io import atomic_dir
-    from perception.dataset import DatasetConfig, generate
+    from exolift.experiments.io import atomic_dir
+    from exolift.perception.dataset import DatasetConfig, generate
 
     if args.views_per_scene < 1 or args.workers < 1:
         raise PerceptionCliError("--views-per-scene and --workers must be >= 1")
@@ -187,8 +187,8 @@ def _run_dataset(args) -> int:
 def _run_train(args) -> int:
     import torch
 
-    from experiments.io import atomic_dir
-    from perception import train as tr
+    from exolift.experiments.io import atomic_dir
+    from exolift.perception import train as tr
 
     torch.manual_seed(args.seed)
     train, test = tr.load_data(args.data)
@@ -217,7 +217,7 @@ def _run_train(args) -> int:
             feature_cache=args.feature_cache,
         )
         if kept is None:
-            from perception.backbones import load_backbone
+            from exolift.perception.backbones import load_backbone
 
             det_test = tr.evaluate_detector(
                 load_backbone(upto="s16").eval(), det_head, test["rgb"], test["labels"]
@@ -256,11 +256,11 @@ def _run_train(args) -> int:
 def _run_eval(args) -> int:
     import torch
 
-    from experiments.io import atomic_dir
-    from perception import dataset as ds
-    from perception import train as tr
-    from perception.classifier import HEADS
-    from perception.models import load_models
+    from exolift.experiments.io import atomic_dir
+    from exolift.perception import dataset as ds
+    from exolift.perception import train as tr
+    from exolift.perception.classifier import HEADS
+    from exolift.perception.models import load_models
 
     torch.manual_seed(args.seed)
     test = tr._concat([ds.load(d, "test") for d in args.data])

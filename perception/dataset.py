@@ -31,11 +31,11 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from perception.sensors import DEFAULT_RGB_SIZE, HipSensors, ToFModel, median_depth_in_box
-from sim.boxes import BoxPlacement, add_box, load_catalogue, payload_class
-from sim.errors import ExoliftError
-from sim.paths import asset_path
-from sim.scene import FLOOR_STYLES
+from exolift.errors import ExoliftError
+from exolift.perception.sensors import DEFAULT_RGB_SIZE, HipSensors, ToFModel, median_depth_in_box
+from exolift.sim.boxes import BoxPlacement, add_box, load_catalogue, payload_class
+from exolift.sim.paths import asset_path
+from exolift.sim.scene import FLOOR_STYLES
 
 __all__ = [
     "DatasetConfig",

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import torch
 
-from perception.backbones import load_backbone
-from perception.classifier import HEADS, PayloadClassifier, make_head
-from perception.detector import Detector, DetectorHead
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
+from exolift.perception.backbones import load_backbone
+from exolift.perception.classifier import HEADS, PayloadClassifier, make_head
+from exolift.perception.detector import Detector, DetectorHead
 
 __all__ = ["WeightsError", "load_models"]
 
@@ -42,7 +42,7 @@ def load_models(
         head: ``"attention"`` or ``"cnn"``.
         backbone: registered backbone name (the heads were trained on its features).
     """
-    from perception.pipeline import default_weights_dir
+    from exolift.perception.pipeline import default_weights_dir
 
     if head not in HEADS:
         raise WeightsError(f"unknown classifier head {head!r}; use one of {', '.join(HEADS)}")

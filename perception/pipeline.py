@@ -31,16 +31,16 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from perception.selection import CONFIDENCE_THRESHOLD, LATCH_DISTANCE_M, select
-from perception.sensors import (
+from exolift.errors import ExoliftError
+from exolift.perception.selection import CONFIDENCE_THRESHOLD, LATCH_DISTANCE_M, select
+from exolift.perception.sensors import (
     DEFAULT_RGB_SIZE,
     RGB_CAMERA,
     HipSensors,
     ToFModel,
     median_depth_in_box,
 )
-from sim.boxes import payload_class
-from sim.errors import ExoliftError
+from exolift.sim.boxes import payload_class
 
 __all__ = [
     "ConfusionPerception",
@@ -60,7 +60,9 @@ class PerceptionError(ExoliftError):
 
 def default_weights_dir() -> Path:
     """``assets/perception`` (the shipped, trained weights)."""
-    return Path(__file__).resolve().parents[1] / "assets" / "perception"
+    from exolift.sim.paths import asset_location
+
+    return asset_location("perception")
 
 
 def scene_boxes(model: mujoco.MjModel) -> dict[str, int]:
@@ -154,13 +156,11 @@ class _Perception:
             The payload class in force: -1 none, 0 light, 1 medium, 2 heavy.
         """
         if not self._open:
-            raise PerceptionError(
-                f"{type(self).__name__} is not open; use it in a `with {type(self).__name__}(...)` block"
-            )
+            name = type(self).__name__
+            raise PerceptionError(f"{name} is not open; use it in a `with {name}(...)` block")
         if target_box is not None and target_box not in self.boxes:
-            raise PerceptionError(
-                f"unknown target box {target_box!r}; the scene has {', '.join(self.boxes) or 'none'}"
-            )
+            known = ", ".join(self.boxes) or "none"
+            raise PerceptionError(f"unknown target box {target_box!r}; the scene has {known}")
         if box_released and (self._latched or self._pending is not None or self._class >= 0):
             self._latched = False
             self._pending = None
@@ -301,7 +301,7 @@ class VisionPipeline(_Perception):
             dropout_prob=dropout_prob,
             seed=seed,
         )
-        from perception.models import load_models
+        from exolift.perception.models import load_models
 
         self.detector, self.classifier = load_models(weights, head=head)
         self.head = head
@@ -320,8 +320,8 @@ class VisionPipeline(_Perception):
         super().close()
 
     def _process(self, t_s, data, target_box):
-        from perception.classifier import geom_features
-        from perception.dataset import crop_square
+        from exolift.perception.classifier import geom_features
+        from exolift.perception.dataset import crop_square
 
         rgb, depth = self.sensors.read(data)
         boxes, scores = self.detector(rgb)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
 
 __all__ = [
     "DEFAULT_RGB_SIZE",

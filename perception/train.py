@@ -24,10 +24,17 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from perception import dataset as ds
-from perception.backbones import load_backbone
-from perception.classifier import HEADS, PayloadClassifier, crops_to_input, geom_features, make_head
-from perception.detector import (
+from exolift.errors import ExoliftError
+from exolift.perception import dataset as ds
+from exolift.perception.backbones import load_backbone
+from exolift.perception.classifier import (
+    HEADS,
+    PayloadClassifier,
+    crops_to_input,
+    geom_features,
+    make_head,
+)
+from exolift.perception.detector import (
     DetectorHead,
     average_precision,
     backbone_features,
@@ -35,7 +42,6 @@ from perception.detector import (
     detector_loss,
     detector_targets,
 )
-from sim.errors import ExoliftError
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +115,7 @@ def evaluate_detector(backbone, head, rgb: np.ndarray, labels: list[dict], batch
     h, w = rgb.shape[1:3]
     dets = []
     for i in range(0, len(rgb), batch):
-        from perception.detector import to_input
+        from exolift.perception.detector import to_input
 
         f = backbone(to_input(rgb[i : i + batch]))
         heat, reg = head(f["s8"], f["s16"])
@@ -134,7 +140,7 @@ def evaluate_detector(backbone, head, rgb: np.ndarray, labels: list[dict], batch
 
 
 def _recall(dets, gts, ignore) -> float:
-    from perception.detector import iou
+    from exolift.perception.detector import iou
 
     hit = tot = 0
     for (boxes, _), g, ig in zip(dets, gts, ignore, strict=False):

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from sim.paths import asset_path
+from exolift.errors import ExoliftError, InvalidInputError, InvalidKeyError
+from exolift.sim.paths import asset_path
 
 #: Stature of de Leva's male reference sample (m).
 REFERENCE_HEIGHT_M = 1.741
@@ -30,7 +31,7 @@ MASS_RANGE_KG = (45.0, 120.0)
 BILATERAL = ("upper_arm", "forearm", "hand", "thigh", "shank", "foot")
 
 
-class SubjectError(ValueError):
+class SubjectError(ExoliftError, ValueError):
     """A subject parameter is outside the range the model is valid for."""
 
 
@@ -105,7 +106,7 @@ def deleva_table(path: Path | None = None) -> dict[str, DeLevaRow]:
         }
     total = sum(row.mass_pct * (2 if name in BILATERAL else 1) for name, row in table.items())
     if abs(total - 100.0) > 0.05:
-        raise ValueError(f"{path}: segment mass fractions sum to {total:.2f} %, not 100 %")
+        raise InvalidInputError(f"{path}: segment mass fractions sum to {total:.2f} %, not 100 %")
     return table
 
 
@@ -161,7 +162,7 @@ class Subject:
         """The scaled parameters of one de Leva segment."""
         table = deleva_table()
         if name not in table:
-            raise KeyError(f"unknown segment {name!r}; known: {', '.join(table)}")
+            raise InvalidKeyError(f"unknown segment {name!r}; known: {', '.join(table)}")
         row = table[name]
         length = row.length_mm / 1000.0 * self.length_scale
         return SegmentParameters(

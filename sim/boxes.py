@@ -21,7 +21,6 @@ Units: metres, kilograms, radians.
 
 from __future__ import annotations
 
-import importlib.resources
 import math
 import tomllib
 from collections.abc import Mapping
@@ -31,6 +30,9 @@ from typing import Any
 
 import mujoco
 import numpy as np
+
+from exolift.errors import ExoliftError, InvalidInputError, MissingFileError
+from exolift.sim.paths import asset_location
 
 __all__ = [
     "CATALOGUE_RELPATH",
@@ -103,15 +105,15 @@ _QUAT_Z_TO_Y = (_SQRT_HALF, -_SQRT_HALF, 0.0, 0.0)
 _QUAT_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 
-class UnknownBoxTypeError(ValueError):
+class UnknownBoxTypeError(ExoliftError, ValueError):
     """A box type id that the catalogue does not define."""
 
 
-class UnknownLayoutError(ValueError):
+class UnknownLayoutError(ExoliftError, ValueError):
     """A content layout id that the catalogue does not define."""
 
 
-class CatalogueError(ValueError):
+class CatalogueError(ExoliftError, ValueError):
     """A malformed catalogue or a box type/layout combination that cannot be built."""
 
 
@@ -370,7 +372,7 @@ def payload_class(payload_kg: float) -> int:
         ValueError: If ``payload_kg`` is negative or not finite.
     """
     if not math.isfinite(payload_kg) or payload_kg < 0.0:
-        raise ValueError(f"payload must be a finite mass >= 0 kg, got {payload_kg!r}")
+        raise InvalidInputError(f"payload must be a finite mass >= 0 kg, got {payload_kg!r}")
     light_max, medium_max = _PAYLOAD_CLASS_LIMITS_KG
     if payload_kg < light_max:
         return 0
@@ -383,17 +385,9 @@ def default_catalogue_path() -> Path:
     """Return the path of the packaged catalogue (which may not exist).
 
     Returns:
-        ``assets/boxes/catalogue.toml`` of the installed ``assets`` package, or
-        next to this package in a source checkout.
+        ``boxes/catalogue.toml`` of the ``exolift.assets`` package data.
     """
-    local = Path(__file__).resolve().parents[1] / "assets" / "boxes" / "catalogue.toml"
-    if local.is_file():
-        return local
-    try:
-        resource = importlib.resources.files("assets") / "boxes" / "catalogue.toml"
-    except ModuleNotFoundError:
-        return local
-    return Path(str(resource))
+    return asset_location("boxes", "catalogue.toml")
 
 
 def load_catalogue(path: str | Path | None = None) -> Catalogue:
@@ -419,7 +413,7 @@ def load_catalogue(path: str | Path | None = None) -> Catalogue:
             if path is None
             else "pass the path of an existing catalogue"
         )
-        raise FileNotFoundError(f"box catalogue not found at {file}; {fix}")
+        raise MissingFileError(f"box catalogue not found at {file}; {fix}")
     try:
         with file.open("rb") as fh:
             raw = tomllib.load(fh)
@@ -524,10 +518,10 @@ def add_box(spec: mujoco.MjSpec, *, placement: BoxPlacement, catalogue: Catalogu
     """
     name = placement.name
     if not name or any(ch.isspace() for ch in name):
-        raise ValueError(f"box name must be non-empty without whitespace, got {name!r}")
+        raise InvalidInputError(f"box name must be non-empty without whitespace, got {name!r}")
     prefix = f"box_{name}"
     if spec.body(prefix) is not None:
-        raise ValueError(f"spec already has a body named {prefix!r}")
+        raise InvalidInputError(f"spec already has a body named {prefix!r}")
     box_type = catalogue.box_type(placement.type_id)
     layout = catalogue.layout(placement.layout_id)
     placed = plan_contents(box_type=box_type, layout=layout)

@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from sim.anthropometry import Subject
-from sim.paths import asset_path
+from exolift.errors import InvalidInputError
+from exolift.sim.anthropometry import Subject
+from exolift.sim.paths import asset_path
 
 #: Motor of the RMD-L-5015 class (120 W) with the D-SEA's reduction. The manufacturer's
 #: datasheet could not be consulted offline: these are class values, see assets/exo/README.md.
@@ -55,14 +56,16 @@ class ExoConfig:
     def __post_init__(self) -> None:
         dx, dz = self.misalignment_m
         if max(abs(dx), abs(dz)) > 0.08:
-            raise ValueError(
+            raise InvalidInputError(
                 f"misalignment {self.misalignment_m} m exceeds the 0.08 m the frame can take; "
                 "pass offsets within +-0.08 m"
             )
         if self.sea_stiffness_nm_rad <= 0:
-            raise ValueError("sea_stiffness_nm_rad must be positive (Nm/rad)")
+            raise InvalidInputError("sea_stiffness_nm_rad must be positive (Nm/rad)")
         if self.coupling_timeconst_s < 0.002:
-            raise ValueError("coupling_timeconst_s must be at least 2 physics steps (0.002 s)")
+            raise InvalidInputError(
+                "coupling_timeconst_s must be at least 2 physics steps (0.002 s)"
+            )
 
 
 def _scale_positions(spec: mujoco.MjSpec, s: float) -> None:

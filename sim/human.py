@@ -21,8 +21,9 @@ from functools import cache
 
 import numpy as np
 
-from sim.anthropometry import Subject
-from sim.paths import asset_path
+from exolift.errors import InvalidInputError
+from exolift.sim.anthropometry import Subject
+from exolift.sim.paths import asset_path
 
 #: Hip joint centre half-separation, shoulder joint centre half-separation, and other widths of
 #: the reference subject (m), scaled with stature.
@@ -168,7 +169,9 @@ def landmarks(subject: Subject) -> Landmarks:
     knee = hip - seg["thigh"].length_m
     ankle = knee - seg["shank"].length_m
     if ankle <= 0.02:
-        raise ValueError(f"ankle height {ankle:.3f} m is not positive: anthropometry is broken")
+        raise InvalidInputError(
+            f"ankle height {ankle:.3f} m is not positive: anthropometry is broken"
+        )
     return Landmarks(ankle, knee, hip, l5s1, xiphion, cervicale, vertex)
 
 

@@ -31,9 +31,9 @@ import mujoco
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from sim.anthropometry import Subject
-from sim.errors import ExoliftError
-from sim.human import JOINT_RANGES_DEG, base_joint, human_mjcf, joint_names
+from exolift.errors import ExoliftError
+from exolift.sim.anthropometry import Subject
+from exolift.sim.human import JOINT_RANGES_DEG, base_joint, human_mjcf, joint_names
 
 SAMPLE_HZ = 200.0
 STYLES = ("stoop", "squat", "mixed")
@@ -638,7 +638,7 @@ GRASP_CLEARANCE_M = 0.015
 
 
 def _handle_height(box_type) -> float:
-    from sim.boxes import FLOOR_GAP_M, HANDLE_HEIGHT_FRAC
+    from exolift.sim.boxes import FLOOR_GAP_M, HANDLE_HEIGHT_FRAC
 
     height = box_type.size_m[2]
     handle = FLOOR_GAP_M + (HANDLE_HEIGHT_FRAC * height if box_type.handles else height)

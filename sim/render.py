@@ -7,6 +7,8 @@ from collections.abc import Iterable
 import mujoco
 import numpy as np
 
+from exolift.errors import InvalidInputError
+
 
 def render_cameras(
     model: mujoco.MjModel,
@@ -28,11 +30,11 @@ def render_cameras(
     known = [model.camera(i).name for i in range(model.ncam)]
     missing = [c for c in names if c not in known]
     if missing:
-        raise ValueError(
+        raise InvalidInputError(
             f"unknown camera(s) {', '.join(missing)}; the model has {', '.join(known)}"
         )
     if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
-        raise ValueError(
+        raise InvalidInputError(
             f"{width}x{height} exceeds the offscreen buffer "
             f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}; raise <visual><global "
             "offwidth/offheight> in assets/scene/scene.xml"

@@ -11,11 +11,12 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from sim.anthropometry import Subject
-from sim.boxes import BoxPlacement, Catalogue, add_box, load_catalogue
-from sim.exo import ExoConfig, couple, exo_spec
-from sim.human import human_mjcf, landmarks
-from sim.paths import asset_path
+from exolift.errors import InvalidInputError
+from exolift.sim.anthropometry import Subject
+from exolift.sim.boxes import BoxPlacement, Catalogue, add_box, load_catalogue
+from exolift.sim.exo import ExoConfig, couple, exo_spec
+from exolift.sim.human import human_mjcf, landmarks
+from exolift.sim.paths import asset_path
 
 HUMAN_PREFIX = "human/"
 EXO_PREFIX = "exo/"
@@ -65,11 +66,11 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         if self.floor not in FLOOR_STYLES:
-            raise ValueError(
+            raise InvalidInputError(
                 f"unknown floor style {self.floor!r}; choose one of {', '.join(FLOOR_STYLES)}"
             )
         if self.clutter < 0:
-            raise ValueError("clutter must be a non-negative number of objects")
+            raise InvalidInputError("clutter must be a non-negative number of objects")
 
 
 def _look_at_xyaxes(eye: np.ndarray, target: np.ndarray) -> list[float]:

@@ -10,7 +10,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from sim.anthropometry import Subject  # noqa: E402
+from exolift.sim.anthropometry import Subject  # noqa: E402
 
 #: The corners of the valid subject range and the paper's mean subject.
 SUBJECTS = [

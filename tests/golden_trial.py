@@ -37,10 +37,10 @@ SERIES = (
 
 
 def golden_run() -> dict:
-    from experiments.run_trial import TrialOptions, run_trial
-    from experiments.trial import TrialSpec
-    from sim.anthropometry import Subject
-    from sim.motion import MotionParams
+    from exolift.experiments.run_trial import TrialOptions, run_trial
+    from exolift.experiments.trial import TrialSpec
+    from exolift.sim.anthropometry import Subject
+    from exolift.sim.motion import MotionParams
 
     spec = TrialSpec(
         protocol="baseline",

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments.analysis import AnalysisError
-from experiments.analysis import optspace as o
+from exolift.experiments.analysis import AnalysisError
+from exolift.experiments.analysis import optspace as o
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 A_TRUE, B_TRUE, C_TRUE = 0.72, 1.1, -1.2

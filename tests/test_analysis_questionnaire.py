@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments.analysis import AnalysisError
-from experiments.analysis import questionnaire as q
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
+from exolift.experiments.analysis import AnalysisError
+from exolift.experiments.analysis import questionnaire as q
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 

@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from experiments.analysis import AnalysisError, report
-from experiments.analysis.synthetic import synthetic_decisions, synthetic_results
+from exolift.experiments.analysis import AnalysisError, report
+from exolift.experiments.analysis.synthetic import synthetic_decisions, synthetic_results
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from experiments.analysis import AnalysisError
-from experiments.analysis import stats as st
-from experiments.analysis.synthetic import synthetic_decisions, synthetic_results
+from exolift.experiments.analysis import AnalysisError
+from exolift.experiments.analysis import stats as st
+from exolift.experiments.analysis.synthetic import synthetic_decisions, synthetic_results
 
 
 def test_bh_against_hand_calculation():

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.boxes import (
+from exolift.sim.boxes import (
     FLOOR_GAP_M,
     MAX_MASS_SCALE,
     MIN_MASS_SCALE,
@@ -492,7 +492,7 @@ def test_unachievable_payload_is_a_catalogue_error(tmp_path, payload, ok):
 
 
 def test_missing_default_catalogue_says_how_to_fix_it(tmp_path, monkeypatch):
-    import sim.boxes
+    from exolift import sim
 
     missing = tmp_path / "assets" / "boxes" / "catalogue.toml"
     monkeypatch.setattr(sim.boxes, "default_catalogue_path", lambda: missing)

@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments import campaign as cp
-from experiments.backends import InProcessBackend, LocalBackend
-from experiments.cli import main
-from sim.errors import DivergenceError
+from exolift.errors import DivergenceError
+from exolift.experiments import campaign as cp
+from exolift.experiments.backends import InProcessBackend, LocalBackend
+from exolift.experiments.cli import main
 
 TINY = dict(duration_s=8.0, cycles=1)
 MUSCLES = ("esl_l", "esl_r", "esi_l", "esi_r", "bf_l", "bf_r", "rf_l", "rf_r")
@@ -373,7 +373,9 @@ def test_ray_backend_through_the_cli_with_a_fake_ray(tmp_path, monkeypatch, caps
     assert init["address"] == "ray://head:10001"
     assert sum(c[0] == "remote" for c in calls) == 8
     assert all(c[1]["num_cpus"] == 1 for c in calls if c[0] == "remote")
-    monkeypatch.setattr("experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1))
+    monkeypatch.setattr(
+        "exolift.experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1)
+    )
     assert main(["campaign", *args, "--out", str(tmp_path / "l")]) == 0
     pd.testing.assert_frame_equal(_results(tmp_path / "r"), _results(tmp_path / "l"))
     hist = json.loads((tmp_path / "r" / "campaign.json").read_text())["history"][0]
@@ -415,7 +417,9 @@ def test_report_errors_and_cli_exit_status_on_failures(tmp_path, monkeypatch, ca
     rc = main(["report", str(tmp_path / "empty")])
     assert rc == 2 and "no finished trials" in capsys.readouterr().err
     monkeypatch.setattr(cp, "default_trial_fn", failing_trial)
-    monkeypatch.setattr("experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1))
+    monkeypatch.setattr(
+        "exolift.experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1)
+    )
     out = tmp_path / "c"
     rc = main(["campaign", "baseline", "--subjects", "1", "--no-report", "--out", str(out)])
     err = capsys.readouterr().err
@@ -426,7 +430,9 @@ def test_report_errors_and_cli_exit_status_on_failures(tmp_path, monkeypatch, ca
 def test_fake_campaign_end_to_end_with_analysis_and_report(tmp_path, monkeypatch, capsys):
     """Orchestration + the analysis: the folder ends with every file the contract names."""
     monkeypatch.setattr(cp, "default_trial_fn", fake_trial)
-    monkeypatch.setattr("experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1))
+    monkeypatch.setattr(
+        "exolift.experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1)
+    )
     out = tmp_path / "b"
     assert main(["campaign", "baseline", "--subjects", "2", "--out", str(out)]) == 0
     for f in ("campaign.json", "results.parquet", "report.md", "optimization.json"):
@@ -479,7 +485,7 @@ def test_real_tiny_campaign_killed_and_resumed_equals_uninterrupted(tmp_path):
 @pytest.mark.slow
 def test_real_ray_matches_local(tmp_path):
     pytest.importorskip("ray")
-    from experiments.backends import RayBackend
+    from exolift.experiments.backends import RayBackend
 
     d = cp.CampaignDesign("baseline", "fractional", subjects=1, **TINY)
     with LocalBackend(2) as be:

@@ -11,10 +11,10 @@ import scipy.signal as sig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.cascade import ABLATIONS, LOG_COLUMNS, ExoController
-from controllers.estimation import ComplementaryFilter, FilteredDerivative, TrunkEstimator
-from controllers.imu import ImuConfig, ImuModel, tilt_from_accel
-from controllers.law import (
+from exolift.controllers.cascade import ABLATIONS, LOG_COLUMNS, ExoController
+from exolift.controllers.estimation import ComplementaryFilter, FilteredDerivative, TrunkEstimator
+from exolift.controllers.imu import ImuConfig, ImuModel, tilt_from_accel
+from exolift.controllers.law import (
     AdaptivePolicy,
     LawParams,
     PayloadGains,
@@ -27,11 +27,11 @@ from controllers.law import (
     tune_k_v,
     upper_body_gravity,
 )
-from controllers.rates import RateError, Rates
-from controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
-from controllers.sea import MotorModel, MotorParams
-from sim.errors import ExoliftError
-from sim.exo import exo_spec
+from exolift.controllers.rates import RateError, Rates
+from exolift.controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
+from exolift.controllers.sea import MotorModel, MotorParams
+from exolift.errors import ExoliftError
+from exolift.sim.exo import exo_spec
 
 # ---------------------------------------------------------------- IMU axis and sign, in MuJoCo
 
@@ -235,7 +235,7 @@ def test_law_gate_quasi_static_negligible_lifting_raises_lowering_lowers():
 
 
 def test_default_gains_follow_the_tuning_rule(mean_subject):
-    from sim.scene import SceneConfig, build_model
+    from exolift.sim.scene import SceneConfig, build_model
 
     model, _ = build_model(mean_subject, SceneConfig(boxes=()))
     data = mujoco.MjData(model)

@@ -9,10 +9,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from controllers.cascade import ExoController
-from controllers.imu import ImuConfig
-from controllers.sea import SeaController
-from controllers.testbench import (
+from exolift.controllers.cascade import ExoController
+from exolift.controllers.imu import ImuConfig
+from exolift.controllers.sea import SeaController
+from exolift.controllers.testbench import (
     SeaRig,
     bandwidth_hz,
     half_sine,
@@ -105,7 +105,7 @@ def test_dob_rejects_an_unmodelled_step_disturbance_markedly_better(rig):
 
 
 def test_cascade_drives_the_full_scene(mean_subject):
-    from sim.scene import SceneConfig, build_model
+    from exolift.sim.scene import SceneConfig, build_model
 
     model, _ = build_model(mean_subject, SceneConfig(boxes=()))
     data = mujoco.MjData(model)

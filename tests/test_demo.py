@@ -9,7 +9,7 @@ import imageio.v3 as iio
 import pandas as pd
 import pytest
 
-from experiments.demo import run_demo
+from exolift.experiments.demo import run_demo
 
 
 @pytest.fixture(scope="module")

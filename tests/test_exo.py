@@ -6,9 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.anthropometry import Subject
-from sim.exo import ExoConfig, exo_spec
-from sim.scene import SceneConfig, build_model
+from exolift.sim.anthropometry import Subject
+from exolift.sim.exo import ExoConfig, exo_spec
+from exolift.sim.scene import SceneConfig, build_model
 
 K = 300.0  # Nm/rad, the default D-SEA stiffness
 
@@ -99,7 +99,7 @@ def test_opposite_thigh_swing_meets_no_spring(mean_subject):
 
 
 def test_motor_reflected_inertia_is_rotor_times_gear_squared(mean_subject):
-    from sim.exo import GEAR_RATIO, MOTOR_TORQUE_CONSTANT_NM_A, ROTOR_INERTIA_KG_M2
+    from exolift.sim.exo import GEAR_RATIO, MOTOR_TORQUE_CONSTANT_NM_A, ROTOR_INERTIA_KG_M2
 
     model, _ = _bench_exo(mean_subject, hold=())
     assert model.dof_armature[model.joint("motor").dofadr[0]] == pytest.approx(
@@ -107,7 +107,7 @@ def test_motor_reflected_inertia_is_rotor_times_gear_squared(mean_subject):
     )
     assert model.actuator("motor").gear[0] == pytest.approx(MOTOR_TORQUE_CONSTANT_NM_A * GEAR_RATIO)
     # 30 Nm nominal assistance is reachable within the current limit
-    from sim.exo import MAX_CURRENT_A, NOMINAL_ASSIST_TORQUE_NM
+    from exolift.sim.exo import MAX_CURRENT_A, NOMINAL_ASSIST_TORQUE_NM
 
     assert model.actuator("motor").ctrlrange[1] == MAX_CURRENT_A
     assert MAX_CURRENT_A * model.actuator("motor").gear[0] > NOMINAL_ASSIST_TORQUE_NM

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import experiments.gym_env as ge
-from sim.errors import DivergenceError, ExoliftError
+import exolift.experiments.gym_env as ge
+from exolift.errors import DivergenceError, ExoliftError
 
 
 def _make(**kw) -> ge.LiftEnv:

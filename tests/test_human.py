@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.anthropometry import Subject, SubjectError
-from sim.human import (
+from exolift.sim.anthropometry import Subject, SubjectError
+from exolift.sim.human import (
     JOINT_RANGES_DEG,
     base_joint,
     human_mjcf,
@@ -19,7 +19,7 @@ from sim.human import (
     muscle_names,
     standing_height,
 )
-from sim.paths import asset_path
+from exolift.sim.paths import asset_path
 from tests.conftest import SUBJECTS
 
 # de Leva (1996) Table 4, males, typed in independently of assets/human/deleva_male.csv:

@@ -8,11 +8,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from experiments.segmentation import segment_lifts
-from sim.anthropometry import Subject
-from sim.boxes import load_catalogue
-from sim.human import JOINT_RANGES_DEG, base_joint, human_mjcf
-from sim.motion import (
+from exolift.experiments.segmentation import segment_lifts
+from exolift.sim.anthropometry import Subject
+from exolift.sim.boxes import load_catalogue
+from exolift.sim.human import JOINT_RANGES_DEG, base_joint, human_mjcf
+from exolift.sim.motion import (
     GRASP_CLEARANCE_M,
     PHASES,
     SAMPLE_HZ,
@@ -135,7 +135,7 @@ def test_hands_reach_the_handles_at_the_bottom(stoop):
     i = int(round(grasps[0].time_s * SAMPLE_HZ))
     f = _fk(Subject(1.76, 72.0), ref, [i])[0]
     hands = 0.5 * (f["grips"][0] + f["grips"][1])
-    from sim.boxes import FLOOR_GAP_M, HANDLE_HEIGHT_FRAC
+    from exolift.sim.boxes import FLOOR_GAP_M, HANDLE_HEIGHT_FRAC
 
     handle_z = FLOOR_GAP_M + HANDLE_HEIGHT_FRAC * BOX.size_m[2]
     assert hands[2] == pytest.approx(handle_z + GRASP_CLEARANCE_M, abs=2e-3)

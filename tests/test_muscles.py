@@ -6,9 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from experiments.muscles import muscle_bias, muscle_gain
-from sim.anthropometry import Subject
-from sim.human import human_mjcf
+from exolift.experiments.muscles import muscle_bias, muscle_gain
+from exolift.sim.anthropometry import Subject
+from exolift.sim.human import human_mjcf
 
 
 @pytest.fixture(scope="module")

@@ -14,11 +14,11 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from perception.dataset import DatasetConfig, _rig_quat, render_split, rig_spec  # noqa: E402
-from perception.detector import average_precision  # noqa: E402
-from perception.models import load_models  # noqa: E402
-from perception.pipeline import VisionPipeline, default_weights_dir  # noqa: E402
-from sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
+from exolift.perception.dataset import DatasetConfig, _rig_quat, render_split, rig_spec  # noqa: E402
+from exolift.perception.detector import average_precision  # noqa: E402
+from exolift.perception.models import load_models  # noqa: E402
+from exolift.perception.pipeline import VisionPipeline, default_weights_dir  # noqa: E402
+from exolift.sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
 
 # Floors stated in docs/perception.md, set below the figures measured on the full held-out
 # split so that a small fresh sample passes reliably.
@@ -66,7 +66,7 @@ def test_shipped_detector_meets_ap_floor_on_fresh_heldout(heldout):
 
 @pytest.mark.slow
 def test_shipped_classifier_beats_chance_on_fresh_heldout(heldout):
-    from perception.classifier import geom_features
+    from exolift.perception.classifier import geom_features
 
     _, cls = load_models(head="cnn")
     meta = heldout["crop_meta"]
@@ -111,7 +111,7 @@ def test_vision_pipeline_decides_on_the_box_ahead():
 
 
 def test_cli_help_and_bad_input(tmp_path, capsys):
-    from perception.cli import main
+    from exolift.perception.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["perception", "train", "--help"])

@@ -11,11 +11,11 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from perception.dataset import DatasetConfig, _jobs, _rig_quat, _sample_scene, rig_spec  # noqa: E402
-from perception.detector import average_precision, iou  # noqa: E402
-from perception.pipeline import ConfusionPerception, OraclePerception, PerceptionError  # noqa: E402
-from perception.selection import pick_up_scores, select  # noqa: E402
-from sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
+from exolift.perception.dataset import DatasetConfig, _jobs, _rig_quat, _sample_scene, rig_spec  # noqa: E402
+from exolift.perception.detector import average_precision, iou  # noqa: E402
+from exolift.perception.pipeline import ConfusionPerception, OraclePerception, PerceptionError  # noqa: E402
+from exolift.perception.selection import pick_up_scores, select  # noqa: E402
+from exolift.sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
 
 
 def test_selection_matches_hand_computation():

@@ -11,9 +11,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from perception.dataset import _rig_quat, rig_spec  # noqa: E402
-from perception.sensors import TOF_SIZE, HipSensors, SensorError, ToFModel, focal_px  # noqa: E402
-from sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
+from exolift.perception.dataset import _rig_quat, rig_spec  # noqa: E402
+from exolift.perception.sensors import TOF_SIZE, HipSensors, SensorError, ToFModel, focal_px  # noqa: E402
+from exolift.sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
 
 
 def test_tof_quantisation_and_range():

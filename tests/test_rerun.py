@@ -28,10 +28,10 @@ def _rerun(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def rrd(tmp_path_factory):
-    from experiments.rerun_log import write_rrd
-    from experiments.run_trial import TrialOptions, run_trial
-    from experiments.trial import TrialSpec
-    from sim.motion import MotionParams
+    from exolift.experiments.rerun_log import write_rrd
+    from exolift.experiments.run_trial import TrialOptions, run_trial
+    from exolift.experiments.trial import TrialSpec
+    from exolift.sim.motion import MotionParams
 
     motion = MotionParams(cycles=1, duration_s=8.0)
     spec = TrialSpec(protocol="baseline", condition="low", payload_kg=5.0, motion=motion)

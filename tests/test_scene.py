@@ -11,10 +11,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.anthropometry import Subject
-from sim.boxes import BoxPlacement, UnknownBoxTypeError
-from sim.paths import MissingAssetError
-from sim.scene import FLOOR_STYLES, SceneConfig, build_model, default_boxes
+from exolift.sim.anthropometry import Subject
+from exolift.sim.boxes import BoxPlacement, UnknownBoxTypeError
+from exolift.sim.paths import MissingAssetError
+from exolift.sim.scene import FLOOR_STYLES, SceneConfig, build_model, default_boxes
 from tests.conftest import SUBJECTS, noisy_controls, warnings_raised
 
 SCENES = {
@@ -56,7 +56,7 @@ def test_no_exo_scene_is_the_same_human(mean_subject):
 
 
 def test_default_boxes_are_5_10_15_kg(mean_subject):
-    from sim.boxes import load_catalogue
+    from exolift.sim.boxes import load_catalogue
 
     cat = load_catalogue()
     model, _ = build_model(mean_subject, SceneConfig(exo=False))
@@ -78,7 +78,7 @@ def test_unknown_box_type_and_floor_are_refused(mean_subject):
 
 
 def test_missing_asset_names_the_file_and_the_fix(tmp_path, monkeypatch, mean_subject):
-    import sim.paths
+    from exolift import sim
 
     monkeypatch.setattr(sim.paths, "ASSETS_DIR", tmp_path)
     with pytest.raises(MissingAssetError) as err:
@@ -89,7 +89,7 @@ def test_missing_asset_names_the_file_and_the_fix(tmp_path, monkeypatch, mean_su
 
 def _exolift(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "experiments", *args], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "exolift", *args], capture_output=True, text=True, timeout=300
     )
 
 

@@ -11,18 +11,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments.run_trial import PAPER_MUSCLES, TrialOptions, run_trial, write_trial
-from experiments.trial import (
+from exolift.errors import DivergenceError
+from exolift.experiments.run_trial import PAPER_MUSCLES, TrialOptions, run_trial, write_trial
+from exolift.experiments.trial import (
     ExoDrive,
     PrescribedHipTorque,
     Trial,
     TrialError,
     TrialSpec,
 )
-from sim.anthropometry import Subject
-from sim.errors import DivergenceError
-from sim.human import human_mjcf
-from sim.motion import MotionParams
+from exolift.sim.anthropometry import Subject
+from exolift.sim.human import human_mjcf
+from exolift.sim.motion import MotionParams
 
 G = 9.81
 SUBJECT = Subject(height_m=1.76, mass_kg=72.0)
@@ -346,8 +346,8 @@ def test_divergence_stops_with_time_and_cause():
 
 
 def test_cli_writes_nothing_when_a_trial_diverges(tmp_path, monkeypatch, capsys):
-    from experiments import cli
-    from experiments import run_trial as rt
+    from exolift.experiments import cli
+    from exolift.experiments import run_trial as rt
 
     def boom(*a, **k):
         raise DivergenceError("t=1.234 s: energy blow-up")

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments.run_trial import TrialOptions, run_trial
-from experiments.trial import TrialSpec
-from sim.anthropometry import Subject
-from sim.motion import PHASES, MotionParams
+from exolift.experiments.run_trial import TrialOptions, run_trial
+from exolift.experiments.trial import TrialSpec
+from exolift.sim.anthropometry import Subject
+from exolift.sim.motion import PHASES, MotionParams
 
 SUBJECT = Subject(height_m=1.76, mass_kg=72.0)
 ONE = MotionParams(cycles=1, duration_s=8.0)

@@ -10,7 +10,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from experiments.video import (  # noqa: E402
+from exolift.experiments.video import (  # noqa: E402
     CLASS_COLORS,
     InsetDetections,
     VideoError,
@@ -39,13 +39,24 @@ SIZE = (320, 240)
 @pytest.fixture(scope="module")
 def trials(tmp_path_factory):
     """The same short trial (seed 3) through `exolift trial`, with and without --video."""
-    from experiments.cli import main
+    from exolift.experiments.cli import main
 
     root = tmp_path_factory.mktemp("video")
     cfg = root / "short.toml"
     cfg.write_text(CONFIG)
-    common = ["trial", "--protocol", "baseline", "--condition", "low", "--payload-kg", "5",
-              "--seed", "3", "--config", str(cfg)]
+    common = [
+        "trial",
+        "--protocol",
+        "baseline",
+        "--condition",
+        "low",
+        "--payload-kg",
+        "5",
+        "--seed",
+        "3",
+        "--config",
+        str(cfg),
+    ]
     assert main([*common, "--video", "--out", str(root / "with")]) == 0
     assert main([*common, "--out", str(root / "without")]) == 0
     return root / "with", root / "without"
@@ -99,8 +110,12 @@ def test_inset_draws_selected_and_decided_boxes():
     rgb = np.zeros((180, 320, 3), np.uint8)
     det = InsetDetections(
         boxes=np.array([[10, 20, 60, 80], [150, 40, 220, 120]], float),
-        scores=np.ones(2), names=["box_b0", "box_b1"], distance_m=np.array([3.0, 1.5]),
-        selected=1, trigger=True, source="truth",
+        scores=np.ones(2),
+        names=["box_b0", "box_b1"],
+        distance_m=np.array([3.0, 1.5]),
+        selected=1,
+        trigger=True,
+        source="truth",
     )
     out = draw_inset(rgb, det, None)
     assert tuple(out[40, 150]) == (255, 230, 0)  # selected: yellow outline

@@ -12,7 +12,7 @@ shapes are documented in ``docs/analysis.md``:
 * :mod:`experiments.analysis.report`: ``report.md`` and ``figures/*.png`` of a campaign folder.
 """
 
-from sim.errors import ExoliftError
+from exolift.errors import ExoliftError
 
 
 class AnalysisError(ExoliftError):

@@ -43,7 +43,7 @@ import pandas as pd
 from scipy.optimize import brentq, curve_fit
 from threadpoolctl import threadpool_limits
 
-from experiments.analysis import AnalysisError
+from exolift.experiments.analysis import AnalysisError
 
 #: The paper's exponential fit and the medium level it implies.
 PAPER = {

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from experiments.analysis import AnalysisError
+from exolift.experiments.analysis import AnalysisError
 
 #: The nine statements, in the paper's order (item k is ``ITEMS[k-1]``).
 ITEMS: tuple[str, ...] = (

@@ -25,9 +25,9 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from experiments.analysis import AnalysisError, optspace, questionnaire, stats
-from experiments.analysis import _draw as dr
-from experiments.io import atomic_dir
+from exolift.experiments.analysis import AnalysisError, optspace, questionnaire, stats
+from exolift.experiments.analysis import _draw as dr
+from exolift.experiments.io import atomic_dir
 
 #: results.parquet: one row per trial, muscle and payload (baseline: the trial's payload;
 #: validation: the lifting cycles of the box of that payload). Name -> meaning.

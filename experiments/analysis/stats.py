@@ -29,8 +29,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from experiments.analysis import AnalysisError
-from experiments.analysis.optspace import write_json_atomic
+from exolift.experiments.analysis import AnalysisError
+from exolift.experiments.analysis.optspace import write_json_atomic
 
 #: Payload classes of the three boxes.
 PAYLOAD_CLASSES: dict[float, str] = {5.0: "light", 10.0: "medium", 15.0: "heavy"}

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from experiments.analysis.stats import reductions_vs_noexo
+from exolift.experiments.analysis.stats import reductions_vs_noexo
 
 MUSCLES = ("esl_l", "esl_r", "esi_l", "esi_r", "bf_l", "bf_r", "rf_l", "rf_r")
 

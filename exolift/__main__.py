@@ -1,0 +1,5 @@
+"""``python -m exolift``: the command line."""
+
+from exolift.experiments.cli import main
+
+raise SystemExit(main())
