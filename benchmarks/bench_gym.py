@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from exolift.experiments.gym_env import LiftEnv
+from exolift.experiments.envs.lift import LiftEnv
 
 
 def _steps_per_s(env: LiftEnv, steps: int, seed: int, policy: str) -> float:

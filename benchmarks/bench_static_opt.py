@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from exolift.experiments.static_opt import solve
+from exolift.experiments.biomechanics.static_opt import solve
 
 
 def run(*, frames: int = 5000, seed: int = 0, method: str = "newton") -> dict:

@@ -15,8 +15,11 @@ import numpy as np
 
 
 def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
-    from exolift.experiments.run_trial import ControllerDrive, TrialOptions, analyse, make_drive
-    from exolift.experiments.trial import Trial, TrialSpec
+    from exolift.experiments.trial.drives import ControllerDrive, make_drive
+    from exolift.experiments.trial.engine import Trial
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.run import analyse
+    from exolift.experiments.trial.spec import TrialSpec
     from exolift.sim.motion import MotionParams
 
     cycles = 7 if duration_s >= 30.0 else max(1, int((duration_s - 4.5) / 3.43))

@@ -18,16 +18,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def run(*, fps: float = 30.0, size: tuple[int, int] = (640, 480)) -> dict:
-    from exolift.experiments.rerun_log import write_rrd
-    from exolift.experiments.run_trial import TrialOptions, run_trial
-    from exolift.experiments.trial import TrialSpec
-    from exolift.experiments.video import write_video
+    from exolift.experiments.media.rerun_log import write_rrd
+    from exolift.experiments.media.video import write_video
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.run import run_trial
+    from exolift.experiments.trial.spec import TrialSpec
     from exolift.sim.motion import MotionParams
 
     motion = MotionParams(cycles=1, duration_s=8.0)
     spec = TrialSpec(protocol="baseline", condition="low", payload_kg=10.0, motion=motion)
     t0 = time.perf_counter()
-    trial = run_trial(spec, TrialOptions(perception="oracle", motion=motion))
+    trial = run_trial(spec, TrialOptions(perception="oracle"))
     trial_s = time.perf_counter() - t0
     sim_s = len(trial["timeseries"]["time_s"]) / spec.log_hz
     with tempfile.TemporaryDirectory() as tmp:

@@ -51,8 +51,10 @@ def main(*, out: Path | None = None) -> int:
             if isinstance(v, int | float):
                 print(f"  {k:34s} {v:12.4g}")
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(results, indent=2))
+        from exolift.io import write_text_atomic
+        from exolift.provenance import provenance
+
+        write_text_atomic(out, json.dumps({**results, "versions": provenance()}, indent=2))
     return 0
 
 

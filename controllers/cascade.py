@@ -39,8 +39,8 @@ from exolift.controllers.rates import Rates
 from exolift.controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
 from exolift.controllers.sea import LIMIT_NAMES, MotorParams, SeaController, SeaGains, SeaParams
 from exolift.errors import ExoliftError
+from exolift.vocabulary import ABLATIONS
 
-ABLATIONS = ("dob", "velocity_term", "payload_gain", "sea")
 #: Columns of :meth:`ExoController.log_arrays` (the contract's controller columns, then extras).
 LOG_COLUMNS = (
     "time_s",
@@ -85,6 +85,11 @@ class ExoController:
         sea_gains, sea_params, motor, limits: low-level and safety settings.
         log: keep one row per SEA tick (:meth:`log_arrays`).
     """
+
+    #: ``tau_adj`` in force instead of the law's ``tau_cmd * k_pyl`` (Nm), or None (the law).
+    #: Set it with :meth:`override_tau_adj`; the watchdog scale, the limits, the SEA loop and
+    #: the motor model act on it as on the law's output.
+    tau_adj_override: float | None = None
 
     def __init__(
         self,
@@ -169,6 +174,9 @@ class ExoController:
         self.payload_class = -1
         self.theta = self.thd = self.thdd = 0.0
         self.tau_cmd = self.tau_adj = self.tau_ref = 0.0
+        self._tau_adj_law = 0.0
+        if self.tau_adj_override is not None:
+            self.tau_adj = self.tau_adj_override
         self.k_pyl = 1.0 if self._fixed_gain else self.policy.gain(-1)
         self.tau_spring = 0.0
         self.output = 0.0  # motor current (A), or the ideal hip torque (Nm) with the sea ablation
@@ -195,6 +203,12 @@ class ExoController:
                 f"payload class {k!r} must be -1 (none), 0 light, 1 medium or 2 heavy"
             )
         self.payload_class = int(k)
+
+    def override_tau_adj(self, value: float | None) -> None:
+        """Replace the mid-level output ``tau_adj`` by ``value`` (Nm) from the next SEA tick
+        on, and until changed (kept by :meth:`reset`); ``None`` restores the law's output."""
+        self.tau_adj_override = None if value is None else float(value)
+        self.tau_adj = self._tau_adj_law if value is None else self.tau_adj_override
 
     # -- the loop ----------------------------------------------------------------------------
     def step(self, t_s: float, sensors: Mapping) -> float:
@@ -251,7 +265,9 @@ class ExoController:
                 self.theta, self.thd, self.thdd, p, velocity_term=self._velocity_term
             )
             self.k_pyl = 1.0 if self._fixed_gain else self.policy.gain(self.payload_class)
-            self.tau_adj = self.tau_cmd * self.k_pyl
+            law = self.tau_cmd * self.k_pyl
+            self._tau_adj_law = law
+            self.tau_adj = law if self.tau_adj_override is None else self.tau_adj_override
         if not sea_tick:
             return self.output
 

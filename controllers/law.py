@@ -29,8 +29,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from exolift.errors import ExoliftError, InvalidInputError
+from exolift.vocabulary import PAYLOAD_CLASSES
 
-LEVELS = ("light", "medium", "heavy")
+#: ``k_pyl`` levels, one per payload class.
+LEVELS = PAYLOAD_CLASSES
 #: Calibration targets (Nm, peak hip torque): mean, std of the paper's low / strong levels.
 TARGET_LOW_NM = (10.80, 0.98)
 TARGET_STRONG_NM = (24.00, 1.00)

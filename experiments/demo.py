@@ -14,6 +14,9 @@ import json
 import time
 from pathlib import Path
 
+from exolift.io import atomic_path, write_text_atomic
+from exolift.provenance import provenance
+
 DEMO_SUBJECTS = 2
 DEMO_ROUNDS = 1
 VIDEO_TRIAL = "validation-s00-adaptive"
@@ -34,8 +37,9 @@ def run_demo(
     """Run the demo into ``out``; returns what was made and how long it took."""
     import os
 
-    from exolift.experiments.backends import make_backend
-    from exolift.experiments.campaign import CampaignDesign, plan, run_campaign, task_spec
+    from exolift.experiments.campaign.backends import make_backend
+    from exolift.experiments.campaign.design import CampaignDesign, plan
+    from exolift.experiments.campaign.runner import run_campaign, task_spec
 
     out = Path(out)
     t0 = time.perf_counter()
@@ -49,16 +53,15 @@ def run_demo(
     made = {"campaign": str(out), "report": str(out / "report.md")}
     video_s = None
     if video and outcome.ok:
-        from exolift.experiments.run_trial import run_trial
-        from exolift.experiments.video import write_video
+        from exolift.experiments.media.video import write_video
+        from exolift.experiments.trial.run import run_trial
 
         task = next(t for t in plan(design) if t.trial_id == VIDEO_TRIAL)
         spec, opts = task_spec(task.to_dict(), design.to_dict())
         t1 = time.perf_counter()
         run = run_trial(spec, opts)
-        tmp = out / ".video.tmp.mp4"
-        write_video(tmp, run, fps=video_fps, size=video_size)
-        os.replace(tmp, out / "video.mp4")
+        with atomic_path(out / "video.mp4") as tmp:
+            write_video(tmp, run, fps=video_fps, size=video_size)
         video_s = time.perf_counter() - t1
         made["video"] = str(out / "video.mp4")
     info = {
@@ -73,6 +76,7 @@ def run_demo(
         "analysis_error": outcome.analysis_error,
         "wall_s": {"campaign": campaign_s, "video": video_s, "total": time.perf_counter() - t0},
         "workers": workers,
+        "versions": provenance(),
     }
-    (out / "demo.json").write_text(json.dumps(info, indent=2))
+    write_text_atomic(out / "demo.json", json.dumps(info, indent=2))
     return info

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import imageio.v3 as iio
 import mujoco
 
-from exolift.experiments.io import atomic_dir
+from exolift.io import atomic_dir
+from exolift.provenance import provenance
 from exolift.sim.anthropometry import Subject
 from exolift.sim.human import SIDES
 from exolift.sim.render import render_cameras
@@ -90,4 +92,5 @@ def write_model(
             writer.writerows(segment_rows(model, subject))
         for cam, img in images.items():
             iio.imwrite(tmp / f"{cam.replace('/', '_')}.png", img)
+        (tmp / "provenance.json").write_text(json.dumps(provenance(), indent=2))
     return sorted(out.iterdir())

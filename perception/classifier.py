@@ -11,7 +11,7 @@ shipped default is the pretrained EfficientNet-Lite0, standing in for MobileNetV
   self-attention block (pre-norm, residual), mean pooling, Linear 256->256, ReLU, dropout 0.4,
   Linear 256->3, softmax.
 
-Inputs: crops uint8 ``(N, 128, 128, 3)`` from :func:`perception.dataset.crop_square`, and for
+Inputs: crops uint8 ``(N, 128, 128, 3)`` from :func:`perception.crops.crop_square`, and for
 the CNN head ``geom (N, 3)`` = width, height, distance in metres.
 """
 

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 
 from exolift.errors import ExoliftError
+from exolift.perception.crops import crop_square
 from exolift.perception.sensors import DEFAULT_RGB_SIZE, HipSensors, ToFModel, median_depth_in_box
 from exolift.sim.boxes import BoxPlacement, add_box, load_catalogue, payload_class
 from exolift.sim.paths import asset_path
@@ -249,33 +250,6 @@ def _set_lighting(model: mujoco.MjModel, base: dict, rng: np.random.Generator) -
     model.light_dir[0] = [-math.cos(el) * math.cos(az), -math.cos(el) * math.sin(az), -math.sin(el)]
     model.vis.headlight.ambient[:] = rng.uniform(0.15, 0.5)
     model.vis.headlight.diffuse[:] = rng.uniform(0.15, 0.55)
-
-
-def crop_square(image: np.ndarray, box: np.ndarray, size: int, margin: float = 0.1) -> np.ndarray:
-    """The square around a box (side ``(1 + margin) * max(w, h)``), zero-padded, resized.
-
-    Args:
-        image: uint8 ``(H, W, 3)``.
-        box: ``(x0, y0, x1, y1)`` in this image's pixels.
-        size: output side, px.
-
-    Returns:
-        uint8 ``(size, size, 3)``.
-    """
-    from PIL import Image
-
-    x0, y0, x1, y1 = (float(v) for v in box)
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    half = max(x1 - x0, y1 - y0, 2.0) * (1 + margin) / 2
-    a0, b0 = int(math.floor(cx - half)), int(math.floor(cy - half))
-    side = max(int(math.ceil(2 * half)), 2)
-    h, w = image.shape[:2]
-    out = np.zeros((side, side, 3), dtype=np.uint8)
-    sx0, sy0 = max(a0, 0), max(b0, 0)
-    sx1, sy1 = min(a0 + side, w), min(b0 + side, h)
-    if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - b0 : sy1 - b0, sx0 - a0 : sx1 - a0] = image[sy0:sy1, sx0:sx1]
-    return np.asarray(Image.fromarray(out).resize((size, size), Image.BILINEAR))
 
 
 def _render_scene(args: tuple) -> dict:

@@ -32,14 +32,11 @@ import mujoco
 import numpy as np
 
 from exolift.errors import ExoliftError
+from exolift.perception.crops import crop_square
+from exolift.perception.hipview import match_detections, scene_boxes
+from exolift.perception.models import default_weights_dir, load_models
 from exolift.perception.selection import CONFIDENCE_THRESHOLD, LATCH_DISTANCE_M, select
-from exolift.perception.sensors import (
-    DEFAULT_RGB_SIZE,
-    RGB_CAMERA,
-    HipSensors,
-    ToFModel,
-    median_depth_in_box,
-)
+from exolift.perception.sensors import DEFAULT_RGB_SIZE, RGB_CAMERA, HipSensors, ToFModel
 from exolift.sim.boxes import payload_class
 
 __all__ = [
@@ -56,23 +53,6 @@ _EPS_T = 1e-9
 
 class PerceptionError(ExoliftError):
     """Bad pipeline settings, missing weights, or a call outside the ``with`` block."""
-
-
-def default_weights_dir() -> Path:
-    """``assets/perception`` (the shipped, trained weights)."""
-    from exolift.sim.paths import asset_location
-
-    return asset_location("perception")
-
-
-def scene_boxes(model: mujoco.MjModel) -> dict[str, int]:
-    """The scene's boxes: body name ``box_<name>`` -> body id (bodies with a free joint)."""
-    out = {}
-    for b in range(model.nbody):
-        name = model.body(b).name
-        if name.startswith("box_") and model.body_jntnum[b] >= 1:
-            out[name] = b
-    return out
 
 
 class _Perception:
@@ -301,8 +281,6 @@ class VisionPipeline(_Perception):
             dropout_prob=dropout_prob,
             seed=seed,
         )
-        from exolift.perception.models import load_models
-
         self.detector, self.classifier = load_models(weights, head=head)
         self.head = head
         self.threshold = float(threshold)
@@ -321,11 +299,10 @@ class VisionPipeline(_Perception):
 
     def _process(self, t_s, data, target_box):
         from exolift.perception.classifier import geom_features
-        from exolift.perception.dataset import crop_square
 
         rgb, depth = self.sensors.read(data)
         boxes, scores = self.detector(rgb)
-        dist = np.array([median_depth_in_box(depth, self.sensors.rgb_box_to_tof(b)) for b in boxes])
+        dist = self.sensors.box_depths_m(depth, boxes)
         f = self.sensors.rgb_focal_px
         sel = select(
             boxes,
@@ -372,19 +349,4 @@ class VisionPipeline(_Perception):
 
     def _match(self, data: mujoco.MjData, box: np.ndarray) -> str | None:
         """The scene box whose centre projects into the detection (nearest to its centre)."""
-        cam = self.sensors.rgb_cam
-        R = data.cam_xmat[cam].reshape(3, 3)
-        w, h = self.sensors.rgb_size
-        f = self.sensors.rgb_focal_px
-        cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
-        best, best_d = None, math.inf
-        for name, b in self.boxes.items():
-            p = R.T @ (data.xpos[b] - data.cam_xpos[cam])
-            if p[2] >= 0:
-                continue
-            u, v = w / 2 + f * p[0] / -p[2], h / 2 - f * p[1] / -p[2]
-            if box[0] <= u <= box[2] and box[1] <= v <= box[3]:
-                dd = math.hypot(u - cx, v - cy)
-                if dd < best_d:
-                    best, best_d = name, dd
-        return best
+        return match_detections(self.sensors, data, self.boxes, np.asarray(box)[None])[0]

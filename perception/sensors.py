@@ -30,6 +30,8 @@ __all__ = [
     "TOF_SIZE",
     "ToFModel",
     "focal_px",
+    "median_depth_in_box",
+    "set_shadows",
 ]
 
 DEFAULT_RGB_SIZE = (320, 180)
@@ -103,6 +105,12 @@ class ToFModel:
             d = np.clip(d, 0.0, self.range_m)
         d[no_return] = 0.0
         return d.astype(np.float32)
+
+
+def set_shadows(renderer: mujoco.Renderer, shadows: bool) -> None:
+    """Switch shadows and floor reflections of ``renderer``'s updated scene on or off."""
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(shadows)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(shadows)
 
 
 def _camera_id(model: mujoco.MjModel, name: str) -> int:
@@ -220,6 +228,23 @@ class HipSensors:
         y = (b[[1, 3]] - h / 2) * s + TOF_SIZE[1] / 2
         return np.array([x[0], y[0], x[1], y[1]])
 
+    def box_depths_m(self, depth_m: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Distance of each RGB-image box: the median valid ToF depth inside it (NaN if none)."""
+        return np.array([median_depth_in_box(depth_m, self.rgb_box_to_tof(b)) for b in boxes])
+
+    def to_rgb_camera(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
+        """World points ``(N, 3)`` in the RGB camera's frame (x right, y up, looking along -z)."""
+        cam = self.rgb_cam
+        R = data.cam_xmat[cam].reshape(3, 3)
+        return (points - data.cam_xpos[cam]) @ R
+
+    def project_rgb(self, points_cam: np.ndarray) -> np.ndarray:
+        """Camera-frame points ``(N, 3)`` (in front: z < 0) to RGB pixels ``(N, 2)`` (u, v)."""
+        w, h = self.rgb_size
+        f = self.rgb_focal_px
+        z = -points_cam[:, 2]
+        return np.stack([w / 2 + f * points_cam[:, 0] / z, h / 2 - f * points_cam[:, 1] / z], 1)
+
     # -- frames ----------------------------------------------------------------------------
     def render_rgb(self, data: mujoco.MjData, size: tuple[int, int] | None = None) -> np.ndarray:
         """RGB uint8 ``(H, W, 3)`` at ``rgb_size`` (or another ``size``, renderer cached)."""
@@ -232,8 +257,7 @@ class HipSensors:
                 self._hires[size] = mujoco.Renderer(self.model, height=size[1], width=size[0])
             r = self._hires[size]
         r.update_scene(data, camera=self.rgb_cam)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.shadows)
+        set_shadows(r, self.shadows)
         return r.render().copy()
 
     def render_depth_true(self, data: mujoco.MjData) -> np.ndarray:

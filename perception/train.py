@@ -48,6 +48,23 @@ log = logging.getLogger(__name__)
 WEIGHT_FILES = ("detector_head.pt", "classifier_cnn.pt", "classifier_attention.pt")
 
 
+__all__ = [
+    "LATCH_RANGE_M",
+    "WEIGHT_FILES",
+    "TrainingError",
+    "accuracy_metrics",
+    "concat_splits",
+    "crop_arrays",
+    "evaluate_detector",
+    "load_data",
+    "save_weights",
+    "sha256sums",
+    "train_classifiers",
+    "train_detector",
+    "write_manifest",
+]
+
+
 class TrainingError(ExoliftError):
     """Training data that cannot be used."""
 
@@ -152,7 +169,13 @@ def _recall(dets, gts, ignore) -> float:
     return hit / tot if tot else float("nan")
 
 
-def _crop_arrays(data: dict, idx=None):
+def crop_arrays(data: dict, idx=None):
+    """The classifier's inputs and labels of a split's crops ``idx`` (default: all).
+
+    Returns:
+        ``(crops, geom, y)``: uint8 crops ``(N, 128, 128, 3)``, their geometry features
+        (:func:`perception.classifier.geom_features`) and payload classes (``torch.long``).
+    """
     meta = data["crop_meta"]
     idx = np.arange(len(meta)) if idx is None else np.asarray(idx)
     crops = data["crops"][idx]
@@ -206,7 +229,7 @@ def _tokens(f: torch.Tensor) -> torch.Tensor:
 def _train_views(train: dict, tr: np.ndarray) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
     """Training crops with their augmented copies: the crop, its mirror image, the
     jittered-box crop(s) and their mirror images (labels and geometry repeated)."""
-    c, g, y = _crop_arrays(train, tr)
+    c, g, y = crop_arrays(train, tr)
     jit = _jitter_arrays(train, tr)
     views = [c, c[:, :, ::-1]]
     for k in range(jit.shape[1]):
@@ -288,7 +311,9 @@ def _fit_head(
     return head
 
 
-def _accuracy(logits: torch.Tensor, y: torch.Tensor, meta: list[dict] | None = None) -> dict:
+def accuracy_metrics(logits: torch.Tensor, y: torch.Tensor, meta: list[dict] | None = None) -> dict:
+    """Classifier accuracy, per class and confusion matrix; with the crops' ``meta``, also on
+    translucent/opaque boxes and in the latch range (:data:`LATCH_RANGE_M`)."""
     pred = logits.argmax(1)
     out = {"accuracy": float((pred == y).float().mean()), "n": int(len(y))}
     cm = np.zeros((3, 3), int)
@@ -366,8 +391,8 @@ def train_classifiers(
         raise TrainingError(f"only {len(tr)} training crops; render more data (--n-train)")
     backbone = load_backbone(upto="head").eval()
     c_aug, g_aug, y_aug = _train_views(train, tr)
-    c_va, g_va, y_va = _crop_arrays(train, va)
-    c_te, g_te, y_te = _crop_arrays(test)
+    c_va, g_va, y_va = crop_arrays(train, va)
+    c_te, g_te, y_te = crop_arrays(test)
     feats = _cached_features(
         backbone, {"train": c_aug, "val": c_va, "test": c_te}, feature_cache, progress
     )
@@ -404,8 +429,10 @@ def train_classifiers(
             patience=patience if kind == "cnn" else min(patience, attention_patience),
         )
         metrics[f"{kind}_frozen"] = {
-            "val_in_distribution": _accuracy(_eval_logits(head, f_va, g_va), y_va, meta_va),
-            "test_held_out": _accuracy(_eval_logits(head, f_te, g_te), y_te, test["crop_meta"]),
+            "val_in_distribution": accuracy_metrics(_eval_logits(head, f_va, g_va), y_va, meta_va),
+            "test_held_out": accuracy_metrics(
+                _eval_logits(head, f_te, g_te), y_te, test["crop_meta"]
+            ),
             "train_s": time.perf_counter() - t0,
             "epochs_run": len(head.history),
             "best_epoch": max(head.history, key=lambda h: (h["val_accuracy"], -h["val_loss"]))[
@@ -435,8 +462,12 @@ def train_classifiers(
             )
             with torch.no_grad():
                 metrics[f"{kind}_scratch"] = {
-                    "val_in_distribution": _accuracy(_logits(net, c_va, g_va), y_va, meta_va),
-                    "test_held_out": _accuracy(_logits(net, c_te, g_te), y_te, test["crop_meta"]),
+                    "val_in_distribution": accuracy_metrics(
+                        _logits(net, c_va, g_va), y_va, meta_va
+                    ),
+                    "test_held_out": accuracy_metrics(
+                        _logits(net, c_te, g_te), y_te, test["crop_meta"]
+                    ),
                     "train_s": time.perf_counter() - t0,
                     "epochs": scratch_epochs,
                     "epochs_run": len(hist),
@@ -557,7 +588,8 @@ def write_manifest(folder: Path, command: str, metrics: dict) -> None:
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
 
 
-def _concat(parts: list[dict]) -> dict:
+def concat_splits(parts: list[dict]) -> dict:
+    """One split from several (:func:`perception.dataset.load` of each folder), concatenated."""
     if len(parts) == 1:
         return parts[0]
     out = {k: np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth_m", "crops")}
@@ -583,6 +615,6 @@ def load_data(folder) -> tuple[dict, dict]:
     close-range views are offset, so the validation split stays by scene)."""
     folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
     return (
-        _concat([ds.load(f, "train") for f in folders]),
-        _concat([ds.load(f, "test") for f in folders]),
+        concat_splits([ds.load(f, "train") for f in folders]),
+        concat_splits([ds.load(f, "test") for f in folders]),
     )

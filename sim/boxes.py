@@ -33,6 +33,7 @@ import numpy as np
 
 from exolift.errors import ExoliftError, InvalidInputError, MissingFileError
 from exolift.sim.paths import asset_location
+from exolift.vocabulary import payload_class  # noqa: F401  (re-exported: part of the box API)
 
 __all__ = [
     "CATALOGUE_RELPATH",
@@ -89,7 +90,6 @@ SHELL_FRICTION = (1.0, 0.005, 0.0001)
 CONTENT_GROUP = 1
 """Geom group of content items (the shell is group 0)."""
 
-_PAYLOAD_CLASS_LIMITS_KG = (7.5, 12.5)
 _EPS = 1e-9
 
 _ORIENTATIONS: dict[str, tuple[str, ...]] = {
@@ -356,29 +356,6 @@ class BoxPlacement:
     layout_id: str
     pos_xy: tuple[float, float]
     yaw_rad: float = 0.0
-
-
-def payload_class(payload_kg: float) -> int:
-    """Return the payload class used by the payload-estimation pipeline.
-
-    Args:
-        payload_kg: Box mass, kg.
-
-    Returns:
-        0 (light, < 7.5 kg), 1 (medium, 7.5 to 12.5 kg inclusive) or
-        2 (heavy, > 12.5 kg).
-
-    Raises:
-        ValueError: If ``payload_kg`` is negative or not finite.
-    """
-    if not math.isfinite(payload_kg) or payload_kg < 0.0:
-        raise InvalidInputError(f"payload must be a finite mass >= 0 kg, got {payload_kg!r}")
-    light_max, medium_max = _PAYLOAD_CLASS_LIMITS_KG
-    if payload_kg < light_max:
-        return 0
-    if payload_kg <= medium_max:
-        return 1
-    return 2
 
 
 def default_catalogue_path() -> Path:

@@ -47,7 +47,7 @@ def _planted(effect=8.0, seed=3, n=12, sd_subject=12.0, sd_resid=14.0):
                             "condition": c,
                             "assistance_type": c,
                             "payload_kg": kg,
-                            "payload_class": st.payload_class(kg),
+                            "payload_class": st.payload_label(kg),
                             "muscle": m,
                             "y": 5
                             + u

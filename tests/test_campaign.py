@@ -19,7 +19,8 @@ import pytest
 
 from exolift.errors import DivergenceError
 from exolift.experiments import campaign as cp
-from exolift.experiments.backends import InProcessBackend, LocalBackend
+from exolift.experiments.campaign import runner, tables
+from exolift.experiments.campaign.backends import InProcessBackend, LocalBackend
 from exolift.experiments.cli import main
 
 TINY = dict(duration_s=8.0, cycles=1)
@@ -69,7 +70,7 @@ def fake_trial(spec, opts):
             w = (t >= c["start_s"]) & (t < c["end_s"])
             env[w] = base * (1 + 0.04 * kg) * (1 - red / 100) * (1.5 + np.sin(3 * t[w]))
         ts[f"emg_{m}"] = env
-        w = cp._window_mask(t, cycles)
+        w = tables._window_mask(t, cycles)
         emg[m] = {"mean": float(env[w].mean()), "peak": float(env[w].max())}
     summary = {
         "protocol": spec.protocol,
@@ -365,7 +366,7 @@ def _fake_ray_module(calls):
 def test_ray_backend_through_the_cli_with_a_fake_ray(tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setitem(sys.modules, "ray", _fake_ray_module(calls))
-    monkeypatch.setattr(cp, "default_trial_fn", fake_trial)
+    monkeypatch.setattr(runner, "default_trial_fn", fake_trial)
     monkeypatch.setenv("RAY_ADDRESS", "ray://head:10001")
     args = ["baseline", "--subjects", "1", "--design", "fractional", "--no-report"]
     assert main(["campaign", *args, "--backend", "ray", "--out", str(tmp_path / "r")]) == 0
@@ -374,7 +375,7 @@ def test_ray_backend_through_the_cli_with_a_fake_ray(tmp_path, monkeypatch, caps
     assert sum(c[0] == "remote" for c in calls) == 8
     assert all(c[1]["num_cpus"] == 1 for c in calls if c[0] == "remote")
     monkeypatch.setattr(
-        "exolift.experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1)
+        "exolift.experiments.campaign.backends.make_backend", lambda *a, **k: InProcessBackend(1)
     )
     assert main(["campaign", *args, "--out", str(tmp_path / "l")]) == 0
     pd.testing.assert_frame_equal(_results(tmp_path / "r"), _results(tmp_path / "l"))
@@ -416,9 +417,9 @@ def test_report_errors_and_cli_exit_status_on_failures(tmp_path, monkeypatch, ca
     (tmp_path / "empty").mkdir()
     rc = main(["report", str(tmp_path / "empty")])
     assert rc == 2 and "no finished trials" in capsys.readouterr().err
-    monkeypatch.setattr(cp, "default_trial_fn", failing_trial)
+    monkeypatch.setattr(runner, "default_trial_fn", failing_trial)
     monkeypatch.setattr(
-        "exolift.experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1)
+        "exolift.experiments.campaign.backends.make_backend", lambda *a, **k: InProcessBackend(1)
     )
     out = tmp_path / "c"
     rc = main(["campaign", "baseline", "--subjects", "1", "--no-report", "--out", str(out)])
@@ -429,9 +430,9 @@ def test_report_errors_and_cli_exit_status_on_failures(tmp_path, monkeypatch, ca
 
 def test_fake_campaign_end_to_end_with_analysis_and_report(tmp_path, monkeypatch, capsys):
     """Orchestration + the analysis: the folder ends with every file the contract names."""
-    monkeypatch.setattr(cp, "default_trial_fn", fake_trial)
+    monkeypatch.setattr(runner, "default_trial_fn", fake_trial)
     monkeypatch.setattr(
-        "exolift.experiments.backends.make_backend", lambda *a, **k: InProcessBackend(1)
+        "exolift.experiments.campaign.backends.make_backend", lambda *a, **k: InProcessBackend(1)
     )
     out = tmp_path / "b"
     assert main(["campaign", "baseline", "--subjects", "2", "--out", str(out)]) == 0
@@ -485,7 +486,7 @@ def test_real_tiny_campaign_killed_and_resumed_equals_uninterrupted(tmp_path):
 @pytest.mark.slow
 def test_real_ray_matches_local(tmp_path):
     pytest.importorskip("ray")
-    from exolift.experiments.backends import RayBackend
+    from exolift.experiments.campaign.backends import RayBackend
 
     d = cp.CampaignDesign("baseline", "fractional", subjects=1, **TINY)
     with LocalBackend(2) as be:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from exolift.experiments.emg import (
+from exolift.experiments.biomechanics.emg import (
     DEFAULT_PROCESSING,
     EMG_RATE_HZ,
     EmgProcessing,

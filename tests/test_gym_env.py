@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import exolift.experiments.gym_env as ge
+import exolift.experiments.envs.lift as ge
 from exolift.errors import DivergenceError, ExoliftError
 
 

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from exolift.experiments.segmentation import segment_lifts
+from exolift.experiments.biomechanics.segmentation import segment_lifts
 from exolift.sim.anthropometry import Subject
 from exolift.sim.boxes import load_catalogue
 from exolift.sim.human import JOINT_RANGES_DEG, base_joint, human_mjcf

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from exolift.experiments.muscles import muscle_bias, muscle_gain
+from exolift.experiments.biomechanics.muscles import muscle_bias, muscle_gain
 from exolift.sim.anthropometry import Subject
 from exolift.sim.human import human_mjcf
 

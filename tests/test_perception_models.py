@@ -111,7 +111,7 @@ def test_vision_pipeline_decides_on_the_box_ahead():
 
 
 def test_cli_help_and_bad_input(tmp_path, capsys):
-    from exolift.perception.cli import main
+    from exolift.experiments.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["perception", "train", "--help"])

@@ -28,14 +28,15 @@ def _rerun(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def rrd(tmp_path_factory):
-    from exolift.experiments.rerun_log import write_rrd
-    from exolift.experiments.run_trial import TrialOptions, run_trial
-    from exolift.experiments.trial import TrialSpec
+    from exolift.experiments.media.rerun_log import write_rrd
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.run import run_trial
+    from exolift.experiments.trial.spec import TrialSpec
     from exolift.sim.motion import MotionParams
 
     motion = MotionParams(cycles=1, duration_s=8.0)
     spec = TrialSpec(protocol="baseline", condition="low", payload_kg=5.0, motion=motion)
-    run = run_trial(spec, TrialOptions(perception="oracle", motion=motion))
+    run = run_trial(spec, TrialOptions(perception="oracle"))
     path = tmp_path_factory.mktemp("rerun") / "trial.rrd"
     info = write_rrd(path, run, image_hz=5.0)
     return path, info, run

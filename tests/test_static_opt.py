@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
-from exolift.experiments.static_opt import solve
+from exolift.experiments.biomechanics.static_opt import solve
 
 
 def _reference(A: np.ndarray, M: np.ndarray, r0: float) -> np.ndarray:
@@ -197,7 +197,7 @@ def test_blocks_without_muscles_or_joints():
 
 
 def test_chunking_does_not_change_the_result(monkeypatch):
-    import exolift.experiments.static_opt as so
+    import exolift.experiments.biomechanics.static_opt as so
 
     rng = np.random.default_rng(9)
     A, M = _benchmark_like(rng, 257, scale=1.5)
@@ -226,7 +226,7 @@ def test_unknown_method_is_refused():
 
 
 def test_frames_the_newton_method_leaves_are_finished_by_the_active_set_method(monkeypatch):
-    import exolift.experiments.static_opt as so
+    import exolift.experiments.biomechanics.static_opt as so
 
     rng = np.random.default_rng(12)
     A, M = _benchmark_like(rng, 40, scale=3.0)

@@ -12,14 +12,12 @@ import pandas as pd
 import pytest
 
 from exolift.errors import DivergenceError
-from exolift.experiments.run_trial import PAPER_MUSCLES, TrialOptions, run_trial, write_trial
-from exolift.experiments.trial import (
-    ExoDrive,
-    PrescribedHipTorque,
-    Trial,
-    TrialError,
-    TrialSpec,
-)
+from exolift.experiments.trial.drives import ExoDrive, PrescribedHipTorque
+from exolift.experiments.trial.engine import Trial
+from exolift.experiments.trial.options import PAPER_MUSCLES, TrialOptions
+from exolift.experiments.trial.outputs import write_trial
+from exolift.experiments.trial.run import run_trial
+from exolift.experiments.trial.spec import TrialError, TrialSpec
 from exolift.sim.anthropometry import Subject
 from exolift.sim.human import human_mjcf
 from exolift.sim.motion import MotionParams
@@ -347,7 +345,7 @@ def test_divergence_stops_with_time_and_cause():
 
 def test_cli_writes_nothing_when_a_trial_diverges(tmp_path, monkeypatch, capsys):
     from exolift.experiments import cli
-    from exolift.experiments import run_trial as rt
+    from exolift.experiments.trial import run as rt
 
     def boom(*a, **k):
         raise DivergenceError("t=1.234 s: energy blow-up")

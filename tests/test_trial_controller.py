@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from exolift.experiments.run_trial import TrialOptions, run_trial
-from exolift.experiments.trial import TrialSpec
+from exolift.experiments.trial.options import TrialOptions
+from exolift.experiments.trial.run import run_trial
+from exolift.experiments.trial.spec import TrialSpec
 from exolift.sim.anthropometry import Subject
 from exolift.sim.motion import PHASES, MotionParams
 

@@ -10,15 +10,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from exolift.experiments.video import (  # noqa: E402
+from exolift.experiments.media.video import (  # noqa: E402
     CLASS_COLORS,
-    InsetDetections,
     VideoError,
     decision_at,
     draw_inset,
     frame_indices,
     write_video,
 )
+from exolift.perception.hipview import HipDetections as InsetDetections  # noqa: E402
 
 CONFIG = """
 [motion]

@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -44,6 +42,8 @@ from scipy.optimize import brentq, curve_fit
 from threadpoolctl import threadpool_limits
 
 from exolift.experiments.analysis import AnalysisError
+from exolift.io import write_text_atomic
+from exolift.provenance import provenance
 
 #: The paper's exponential fit and the medium level it implies.
 PAPER = {
@@ -630,19 +630,9 @@ def _json_default(o):
 
 
 def write_json_atomic(path: str | Path, obj: dict) -> Path:
-    """Write ``obj`` as JSON to ``path`` via a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(_clean(obj), f, indent=2, default=_json_default, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ``obj`` as strict JSON (no NaN) to ``path`` atomically."""
+    text = json.dumps(_clean(obj), indent=2, default=_json_default, allow_nan=False) + "\n"
+    return write_text_atomic(path, text)
 
 
 def _clean(o):
@@ -662,4 +652,4 @@ def _clean(o):
 
 def write_optimization_json(path: str | Path, result: OptimizationResult) -> Path:
     """``optimization.json`` of a baseline campaign (atomic)."""
-    return write_json_atomic(path, result.to_dict())
+    return write_json_atomic(path, {**result.to_dict(), "versions": provenance()})

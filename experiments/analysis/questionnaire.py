@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from exolift.experiments.analysis import AnalysisError
+from exolift.vocabulary import CONDITIONS, PROTOCOLS
 
 #: The nine statements, in the paper's order (item k is ``ITEMS[k-1]``).
 ITEMS: tuple[str, ...] = (
@@ -125,8 +126,9 @@ def score_table(df: pd.DataFrame) -> pd.DataFrame:
 
 #: Required columns of an answers CSV (``docs/questionnaire.md``), besides ``q1``..``q9``.
 CSV_KEYS: tuple[str, ...] = ("subject_id", "protocol", "condition", "payload_kg")
-CSV_PROTOCOLS = ("baseline", "validation")
-CSV_CONDITIONS = ("low", "medium", "strong", "static", "adaptive")
+CSV_PROTOCOLS = PROTOCOLS
+#: Conditions with the exoskeleton (the questionnaire is answered after wearing it).
+CSV_CONDITIONS = tuple(c for c in CONDITIONS if c != "no_exo")
 
 
 def read_answers_csv(path: str | Path) -> pd.DataFrame:

@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +25,8 @@ from scipy import stats as sps
 
 from exolift.experiments.analysis import AnalysisError, optspace, questionnaire, stats
 from exolift.experiments.analysis import _draw as dr
-from exolift.experiments.io import atomic_dir
+from exolift.io import atomic_dir, atomic_path, write_text_atomic
+from exolift.provenance import provenance
 
 #: results.parquet: one row per trial, muscle and payload (baseline: the trial's payload;
 #: validation: the lifting cycles of the box of that payload). Name -> meaning.
@@ -97,27 +96,9 @@ def _read_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _write_text_atomic(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _write_parquet_atomic(path: Path, df: pd.DataFrame) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         df.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -511,7 +492,7 @@ def write_report(campaign_dir: str | Path) -> list[Path]:
                     if p is not None:
                         figs.append(p.name)
     md = render_markdown(d, results, opt, st, figs)
-    report = _write_text_atomic(d / "report.md", md)
+    report = write_text_atomic(d / "report.md", md)
     return [report, *[d / "figures" / f for f in figs]]
 
 
@@ -520,6 +501,7 @@ def render_markdown(
 ) -> str:
     n_subj = results["subject_id"].nunique()
     protos = sorted(set(results["protocol"]))
+    prov = provenance()
     src = []
     if opt:
         src.append(f"optimisation discomfort/preference: {opt.get('sources', {})}")
@@ -534,6 +516,11 @@ def render_markdown(
         "optimisation of muscle activations, processed like surface EMG). Where the sources say "
         "`model`, questionnaire answers and preferences come from the virtual response model "
         "(`experiments/analysis/questionnaire.py`), not from people. " + "; ".join(src),
+        "",
+        f"Produced by exolift {prov['exolift']}"
+        + (f" (git {prov['git']['commit'][:12]})" if prov.get("git") else "")
+        + f" with mujoco {prov['mujoco']}, numpy {prov['numpy']}, scipy {prov['scipy']}, "
+        f"statsmodels {prov['statsmodels']}, scikit-learn {prov['scikit-learn']}.",
         "",
         "## Headline numbers beside the paper",
         "",

@@ -31,10 +31,11 @@ from scipy import stats as sps
 
 from exolift.experiments.analysis import AnalysisError
 from exolift.experiments.analysis.optspace import write_json_atomic
+from exolift.provenance import provenance
+from exolift.vocabulary import PAYLOAD_CLASSES, PAYLOADS_KG, payload_class, payload_class_name
 
-#: Payload classes of the three boxes.
-PAYLOAD_CLASSES: dict[float, str] = {5.0: "light", 10.0: "medium", 15.0: "heavy"}
-CLASSES: tuple[str, ...] = ("light", "medium", "heavy")
+#: Payload classes, in class order (:data:`exolift.vocabulary.PAYLOAD_CLASSES`).
+CLASSES: tuple[str, ...] = PAYLOAD_CLASSES
 
 #: The paper's validation statistics (for the report's comparison).
 PAPER_STATS = {
@@ -51,11 +52,11 @@ PAPER_STATS = {
 }
 
 
-def payload_class(kg: float) -> str:
-    for k, name in PAYLOAD_CLASSES.items():
-        if abs(float(kg) - k) < 1e-6:
-            return name
-    raise AnalysisError(f"payload {kg} kg is not one of the 5/10/15 kg boxes")
+def payload_label(kg: float) -> str:
+    """The payload class name of one of the paper's boxes (5, 10 or 15 kg)."""
+    if not any(abs(float(kg) - k) < 1e-6 for k in PAYLOADS_KG):
+        raise AnalysisError(f"payload {kg} kg is not one of the 5/10/15 kg boxes")
+    return payload_class_name(payload_class(float(kg)))
 
 
 def _need(df: pd.DataFrame, cols: Sequence[str], what: str) -> None:
@@ -397,7 +398,7 @@ def lmm_table(results: pd.DataFrame, *, group: str = "back", stat: str = "mean")
     ]
     r = r.groupby(["subject_id", "condition", "payload_kg", "muscle"], as_index=False)[col].mean()
     r["assistance_type"] = r["condition"]
-    r["payload_class"] = [payload_class(k) for k in r["payload_kg"]]
+    r["payload_class"] = [payload_label(k) for k in r["payload_kg"]]
     return r
 
 
@@ -427,7 +428,7 @@ def validation_stats(
     if questionnaire is not None and len(questionnaire):
         q = questionnaire[questionnaire["condition"].isin(["static", "adaptive"])].copy()
         q["assistance_type"] = q["condition"]
-        q["payload_class"] = [payload_class(k) for k in q["payload_kg"]]
+        q["payload_class"] = [payload_label(k) for k in q["payload_kg"]]
         out["lmm_discomfort"] = fit_lmm(q, "j_dsc", fixed=("assistance_type", "payload_class"))
     if decisions is not None and len(decisions):
         out["pipeline"] = pipeline_metrics(decisions)
@@ -439,4 +440,4 @@ def validation_stats(
 
 def write_stats_json(path: str | Path, stats: dict) -> Path:
     """``stats.json`` of a validation campaign (atomic)."""
-    return write_json_atomic(path, stats)
+    return write_json_atomic(path, {**stats, "versions": provenance()})

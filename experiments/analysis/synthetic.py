@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from exolift.experiments.analysis.stats import reductions_vs_noexo
+from exolift.vocabulary import CONDITIONS_BY_PROTOCOL, PAYLOAD_CLASSES, PAYLOADS_KG
 
 MUSCLES = ("esl_l", "esl_r", "esi_l", "esi_r", "bf_l", "bf_r", "rf_l", "rf_r")
 
@@ -34,9 +35,9 @@ def synthetic_results(
         u = rng.normal(0, 4)
         base_act = {m: 0.1 + 0.05 * rng.random() for m in MUSCLES}
         for proto in protocols:
-            conds = ["no_exo", *levels] if proto == "baseline" else ["no_exo", "static", "adaptive"]
+            conds = CONDITIONS_BY_PROTOCOL[proto]
             for cond in conds:
-                kgs = (5.0, 10.0, 15.0)
+                kgs = PAYLOADS_KG
                 for kg in kgs if proto == "baseline" else [None]:
                     tid = f"{proto}-{sid}-{cond}" + (f"-{kg:g}" if kg else "")
                     for kg2 in [kg] if kg else list(kgs):
@@ -87,7 +88,7 @@ def synthetic_results(
 
 def synthetic_decisions(n_subjects: int = 6, seed: int = 0, p_correct: float = 0.8):
     rng = np.random.default_rng(seed)
-    cls = ("light", "medium", "heavy")
+    cls = PAYLOAD_CLASSES
     rows = []
     for s in range(n_subjects):
         for r in range(3):

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from exolift.experiments import emg as emg_mod
-from exolift.experiments.static_opt import solve
+from exolift.experiments.biomechanics import emg as emg_mod
+from exolift.experiments.biomechanics.static_opt import solve
 from exolift.sim.human import muscle_names, tendon_jacobian
 
 #: Joints with muscles across them, in the order of the static-optimisation problem.

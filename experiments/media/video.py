@@ -16,7 +16,8 @@ What a frame shows (docs/video.md):
 Rendering runs in a separate *spawned* process fed copies of the arrays it needs (the compiled
 model pickled to bytes, the state at the frame times, the overlay series), after the trial:
 it cannot change the simulation or its results, and GL contexts never live in the parent.
-:func:`render_payload` and :class:`HipView` are shared with :mod:`experiments.rerun_log`.
+:func:`render_payload` and :class:`HipView` are shared with :mod:`.rerun_log`; the hip view
+itself (its frames, detections, box matching) is :mod:`perception.hipview`.
 """
 
 from __future__ import annotations
@@ -26,18 +27,21 @@ import os
 import pickle
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from exolift.errors import ExoliftError
+from exolift.vocabulary import NO_CLASS, PAYLOAD_CLASSES, payload_class_name
+
+if TYPE_CHECKING:
+    from exolift.perception.hipview import HipDetections
 
 __all__ = [
     "CLASS_NAMES",
     "DETECTION_MODES",
-    "HipView",
     "VideoError",
     "frame_indices",
     "render_payload",
@@ -45,7 +49,7 @@ __all__ = [
 ]
 
 #: ``payload_class_est`` codes.
-CLASS_NAMES = {-1: "none", 0: "light", 1: "medium", 2: "heavy"}
+CLASS_NAMES = {k: payload_class_name(k) for k in (NO_CLASS, *range(len(PAYLOAD_CLASSES)))}
 #: Colours (RGB) of the payload classes on the overlays.
 CLASS_COLORS = {-1: (150, 150, 150), 0: (80, 200, 120), 1: (255, 170, 40), 2: (235, 70, 60)}
 #: Colours (RGB) of the lift phases (sim.motion.PHASES codes).
@@ -239,198 +243,12 @@ def _shadows(payload: dict) -> bool:
     return payload.get("render_quality", "fast") == "full"
 
 
-@dataclass
-class InsetDetections:
-    """Boxes seen in one hip RGB frame (pixels of ``HipView.rgb_size``)."""
-
-    boxes: np.ndarray  # (N, 4) x0, y0, x1, y1
-    scores: np.ndarray  # (N,)
-    names: list  # scene box body matched to each (or None)
-    distance_m: np.ndarray  # (N,)
-    selected: int  # index of the box selected by the pick-up probability (-1: none)
-    trigger: bool  # selected box nearer than the latch distance
-    source: str  # "detector" or "truth"
-
-
-class HipView:
-    """The hip RGB (and ToF) frames of a state, with the boxes seen in them.
-
-    Uses :class:`perception.sensors.HipSensors` (renderers opened once, closed by ``with``)
-    and :func:`perception.selection.select`; ``detections="detector"`` runs the shipped
-    detector (:func:`perception.models.load_models`) on the frame, ``"truth"`` projects the
-    scene's boxes, ``"auto"`` tries the detector and falls back to truth.
-    """
-
-    def __init__(
-        self,
-        model,
-        *,
-        detections: str = "auto",
-        seed: int = 0,
-        shadows: bool = False,
-        rgb_size: tuple[int, int] | None = None,
-    ):
-        from exolift.perception.pipeline import scene_boxes
-        from exolift.perception.sensors import HipSensors
-
-        self.model = model
-        self.boxes = scene_boxes(model)
-        self.detector = None
-        self.mode = detections
-        if detections == "auto":
-            from exolift.perception.pipeline import default_weights_dir
-
-            if not (default_weights_dir() / "detector_head.pt").is_file():
-                detections = self.mode = "truth"  # no trained weights: skip importing torch
-        if detections in ("auto", "detector"):
-            try:
-                from exolift.perception.models import load_models
-
-                self.detector, _ = load_models()
-                self.mode = "detector"
-            except Exception as exc:  # missing weights or torch: say so, fall back
-                if detections == "detector":
-                    raise VideoError(f"the detector cannot be loaded ({exc})") from exc
-                self.mode = "truth"
-        # the detector sees the pipeline's own resolution; otherwise any size (same field of view)
-        size = {} if rgb_size is None or self.mode == "detector" else {"rgb_size": rgb_size}
-        self.sensors = HipSensors(model, seed=seed, shadows=shadows, **size)
-        self.rgb_size = self.sensors.rgb_size
-        self._box_geoms = {
-            name: [g for g in range(model.ngeom) if model.geom_bodyid[g] == b]
-            for name, b in self.boxes.items()
-        }
-
-    def __enter__(self) -> HipView:
-        self.sensors.__enter__()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.sensors.close()
-
-    def rgb(self, data) -> np.ndarray:
-        return self.sensors.render_rgb(data)
-
-    def depth(self, data) -> np.ndarray:
-        """The ToF frame (float32 m, 0 = no return)."""
-        return self.sensors.tof.apply(self.sensors.render_depth_true(data), self.sensors.rng)
-
-    # camera geometry -------------------------------------------------------------------
-    def _to_cam(self, data, pts: np.ndarray) -> np.ndarray:
-        cam = self.sensors.rgb_cam
-        R = data.cam_xmat[cam].reshape(3, 3)
-        return (pts - data.cam_xpos[cam]) @ R  # rows: camera-frame points (x right, y up, -z)
-
-    def _project(self, p: np.ndarray) -> np.ndarray:
-        w, h = self.rgb_size
-        f = self.sensors.rgb_focal_px
-        z = -p[:, 2]
-        return np.stack([w / 2 + f * p[:, 0] / z, h / 2 - f * p[:, 1] / z], 1)
-
-    def true_boxes(self, data) -> tuple[np.ndarray, list, np.ndarray]:
-        """The scene's boxes in the RGB image: pixel boxes, body names, depth of the centre."""
-        w, h = self.rgb_size
-        m = self.model
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-        out, names, dist = [], [], []
-        for name, geoms in self._box_geoms.items():
-            corners = []
-            for g in geoms:
-                c, hs = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-                local = c + signs * hs
-                R = data.geom_xmat[g].reshape(3, 3)
-                corners.append(local @ R.T + data.geom_xpos[g])
-            pc = self._to_cam(data, np.concatenate(corners))
-            if np.any(pc[:, 2] > -0.05):  # (partly) behind the camera
-                continue
-            uv = self._project(pc)
-            x0, y0 = np.clip(uv.min(0), 0, [w, h])
-            x1, y1 = np.clip(uv.max(0), 0, [w, h])
-            if x1 - x0 < 2 or y1 - y0 < 2:
-                continue
-            out.append([x0, y0, x1, y1])
-            names.append(name)
-            dist.append(float(-self._to_cam(data, data.xpos[self.boxes[name]][None])[0, 2]))
-        return np.array(out, dtype=np.float64).reshape(-1, 4), names, np.array(dist)
-
-    def _match(self, data, boxes: np.ndarray) -> list:
-        """Scene box whose centre projects into each detection (nearest its centre)."""
-        names = list(self.boxes)
-        if not names or not len(boxes):
-            return [None] * len(boxes)
-        pc = self._to_cam(data, np.array([data.xpos[self.boxes[n]] for n in names]))
-        front = pc[:, 2] < 0
-        uv = self._project(np.where(front[:, None], pc, [[0.0, 0.0, -1.0]]))
-        out = []
-        for b in boxes:
-            inside = (
-                front
-                & (uv[:, 0] >= b[0])
-                & (uv[:, 0] <= b[2])
-                & (uv[:, 1] >= b[1])
-                & (uv[:, 1] <= b[3])
-            )
-            if not inside.any():
-                out.append(None)
-                continue
-            d = np.hypot(uv[:, 0] - (b[0] + b[2]) / 2, uv[:, 1] - (b[1] + b[3]) / 2)
-            out.append(names[int(np.argmin(np.where(inside, d, np.inf)))])
-        return out
-
-    def detect(self, data, rgb: np.ndarray, depth: np.ndarray | None = None) -> InsetDetections:
-        """Boxes in ``rgb`` (this state's frame) and the selected one."""
-        from exolift.perception.selection import select
-        from exolift.perception.sensors import median_depth_in_box
-
-        if self.mode == "detector":
-            boxes, scores = self.detector(rgb)
-            boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-            if depth is None:
-                depth = self.depth(data)
-            dist = np.array(
-                [median_depth_in_box(depth, self.sensors.rgb_box_to_tof(b)) for b in boxes]
-            )
-            names = self._match(data, boxes)
-        else:
-            boxes, names, dist = self.true_boxes(data)
-            scores = np.ones(len(boxes))
-        sel = select(
-            boxes, scores, dist, image_width=self.rgb_size[0], focal_px=self.sensors.rgb_focal_px
-        )
-        return InsetDetections(
-            boxes,
-            np.asarray(scores, dtype=np.float64),
-            names,
-            dist,
-            sel.index,
-            sel.trigger,
-            self.mode,
-        )
-
-
 def decision_at(decisions: list[dict], t: float, class_in_force: int) -> dict | None:
     """The perception decision in force at ``t`` (the latest one taken, while a class is)."""
     if class_in_force < 0:
         return None
     past = [d for d in decisions if d["decided_at_s"] <= t + 1e-9]
     return past[-1] if past else None
-
-
-def _set_state(model, data, qpos) -> None:
-    import mujoco
-
-    data.qpos[:] = qpos
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_comPos(model, data)
-    mujoco.mj_camlight(model, data)
-    mujoco.mj_tendon(model, data)
-
-
-def _fast_flags(renderer, shadows: bool) -> None:
-    import mujoco
-
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(shadows)
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(shadows)
 
 
 def render_payload(payload: dict) -> dict:
@@ -440,6 +258,9 @@ def render_payload(payload: dict) -> dict:
     import cv2
     import imageio.v2 as imageio
     import mujoco
+
+    from exolift.perception.hipview import DetectorUnavailableError, HipView, set_state
+    from exolift.perception.sensors import set_shadows
 
     w, h = payload["size"]
     fps = payload["fps"]
@@ -463,7 +284,7 @@ def render_payload(payload: dict) -> dict:
         ffmpeg_log_level="error",
         output_params=["-preset", "veryfast"],
     )
-    det: InsetDetections | None = None
+    det: HipDetections | None = None
     mode = "none"
     t_render = 0.0
     import contextlib
@@ -473,22 +294,24 @@ def render_payload(payload: dict) -> dict:
         main = stack.enter_context(mujoco.Renderer(model, height=h, width=w))
         hip = None
         if use_inset:
-            hip = stack.enter_context(
-                HipView(
+            try:
+                view = HipView(
                     model,
                     detections="none" if payload["detections"] == "none" else payload["detections"],
                     seed=payload["seed"],
                     shadows=_shadows(payload),
                     rgb_size=_inset_size(w),
                 )
-            )
+            except DetectorUnavailableError as exc:
+                raise VideoError(str(exc)) from exc.__cause__
+            hip = stack.enter_context(view)
             mode = "none" if payload["detections"] == "none" else hip.mode
         t0 = time.perf_counter()
         inset_img = None
         for k in range(n):
-            _set_state(model, data, payload["qpos"][k])
+            set_state(model, data, payload["qpos"][k])
             main.update_scene(data, camera="tracking")
-            _fast_flags(main, _shadows(payload))
+            set_shadows(main, _shadows(payload))
             frame = main.render()
             if hip is None:
                 inset_img = None
@@ -517,7 +340,7 @@ def render_payload(payload: dict) -> dict:
     }
 
 
-def draw_inset(rgb: np.ndarray, det: InsetDetections | None, decision: dict | None) -> np.ndarray:
+def draw_inset(rgb: np.ndarray, det: HipDetections | None, decision: dict | None) -> np.ndarray:
     """The hip frame with its boxes: all seen (thin), selected (yellow), decided (class colour)."""
     import cv2
 

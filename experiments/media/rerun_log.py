@@ -30,14 +30,12 @@ from pathlib import Path
 import numpy as np
 
 from exolift.controllers.cascade import CONTRACT_COLUMNS
-from exolift.experiments.video import (
+from exolift.experiments.media.video import (
     CLASS_COLORS,
     CLASS_NAMES,
     DETECTION_MODES,
-    HipView,
     VideoError,
     _load_model,
-    _set_state,
     _spawned,
     decision_at,
     frame_indices,
@@ -225,6 +223,8 @@ def record_payload(payload: dict) -> dict:
     import mujoco
     import rerun as rr
 
+    from exolift.perception.hipview import HipView, set_state
+
     rec = rr.RecordingStream("exolift")
     rec.save(payload["path"])
     rec.send_property("trial", rr.AnyValues(label=payload["label"]))
@@ -238,7 +238,7 @@ def record_payload(payload: dict) -> dict:
     xpos = np.zeros((n, model.nbody, 3))
     xquat = np.zeros((n, model.nbody, 4))
     for k in range(n):
-        _set_state(model, data, payload["qpos"][k])
+        set_state(model, data, payload["qpos"][k])
         xpos[k], xquat[k] = data.xpos, data.xquat
     pose_time = [rr.TimeColumn(TIMELINE, duration=pt)]
     for b in range(1, model.nbody):
@@ -315,7 +315,7 @@ def record_payload(payload: dict) -> dict:
                 static=True,
             )
             for k, t in enumerate(payload["image_times_s"]):
-                _set_state(model, data, payload["image_qpos"][k])
+                set_state(model, data, payload["image_qpos"][k])
                 rec.set_time(TIMELINE, duration=float(t))
                 for ent, cam in (("world/hip_rgb", s.rgb_cam), ("world/hip_tof", s.tof_cam)):
                     rec.log(

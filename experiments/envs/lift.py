@@ -1,9 +1,9 @@
 """``exolift/Lift-v0``: the closed-loop lifting trial as a Gymnasium environment.
 
-Importing this module registers the id (``import experiments.gym_env`` first, or
-``gymnasium.make("exolift.experiments.gym_env:exolift/Lift-v0")``, which imports it for you).
+Registered by :mod:`exolift.experiments.envs` (``import exolift.experiments.envs``, or
+``gymnasium.make("exolift.experiments.envs:exolift/Lift-v0")``, which imports it for you).
 
-One episode is one baseline-protocol trial (experiments/trial.py): the virtual subject lifts a
+One episode is one baseline-protocol trial (experiments/trial/): the virtual subject lifts a
 box of one payload (drawn per episode from ``payloads_kg`` with the env's seed) in stoop
 lifting paced by the metronome; the exoskeleton runs the whole controller cascade
 (controllers/cascade.py: IMU, estimator, mid-level law, safety layer, SEA PID + DOB, motor
@@ -18,6 +18,13 @@ Either way ``tau_adj`` still passes the watchdog's assistance scale, the +-30 Nm
 +-300 Nm/s reference limits and the SEA loop with its motor limits (12 A, 120 W, speed): the
 agent never commands the motor directly. See docs/gym_env.md for the observation, the reward
 and the episode's end.
+
+The env uses the project's classes through their public interfaces only: a plain
+:class:`~exolift.experiments.trial.engine.Trial` per payload (``record=`` for the log,
+``start(sink_m=...)`` to reuse the floor sink of its first episode, and an ``after_step``
+observer hook that sums the per-physics-step costs) and a plain
+:class:`~exolift.controllers.cascade.ExoController` (the gain action is its payload-gain
+policy; the torque action is :meth:`~exolift.controllers.cascade.ExoController.override_tau_adj`).
 """
 
 from __future__ import annotations
@@ -34,19 +41,20 @@ from exolift.controllers.cascade import ABLATIONS as CONTROLLER_ABLATIONS
 from exolift.controllers.cascade import ExoController
 from exolift.controllers.imu import ImuConfig
 from exolift.controllers.law import (
-    MEDIUM_FRACTION_BASELINE,
     Calibration,
     LawParams,
-    calibrate_payload_gains,
 )
 from exolift.errors import DivergenceError, ExoliftError
-from exolift.experiments.run_trial import DEFAULT_CONFUSION, ControllerDrive, calibration_peaks
-from exolift.experiments.trial import PAYLOADS_KG, Trial, TrialError, TrialSpec
+from exolift.experiments.envs import ENV_ID  # noqa: F401  (registered there; kept for callers)
+from exolift.experiments.trial.calibration import calibrate_subject
+from exolift.experiments.trial.drives import ControllerDrive
+from exolift.experiments.trial.engine import Trial
+from exolift.experiments.trial.options import DEFAULT_CONFUSION
+from exolift.experiments.trial.spec import PAYLOADS_KG, TrialError, TrialSpec
 from exolift.sim.anthropometry import Subject
-from exolift.sim.boxes import payload_class
 from exolift.sim.motion import PHASES, MotionParams
+from exolift.vocabulary import PAYLOAD_CLASSES, payload_class
 
-ENV_ID = "exolift/Lift-v0"
 ACTIONS = ("gain", "torque")
 GAIN_RANGE = (0.0, 1.5)
 TORQUE_RANGE_NM = (-30.0, 30.0)
@@ -118,18 +126,12 @@ _CALIBRATIONS: dict[tuple, Calibration] = {}
 
 
 def calibrate(subject: Subject, law: LawParams, seed: int) -> Calibration:
-    """The subject's payload gains, as ``experiments.run_trial.make_drive`` calibrates them
-    for the baseline protocol (memoised: it is deterministic)."""
+    """The subject's payload gains for the baseline protocol, as every trial calibrates them
+    (:func:`exolift.experiments.trial.calibration.calibrate_subject`; memoised: deterministic)."""
     key = (repr(subject), repr(law), int(seed))
     cal = _CALIBRATIONS.get(key)
     if cal is None:
-        peak5, peak15 = calibration_peaks(subject, law, seed=seed)
-        cal = calibrate_payload_gains(
-            peak5,
-            peak15,
-            rng=np.random.default_rng([seed, 3]),
-            medium_fraction=MEDIUM_FRACTION_BASELINE,
-        )
+        cal = calibrate_subject(subject, law, motion_seed=seed, protocol="baseline")
         _CALIBRATIONS[key] = cal
     return cal
 
@@ -149,28 +151,6 @@ class _ActionGain:
         return {"kind": self.kind}
 
 
-class OverridableController(ExoController):
-    """:class:`ExoController` whose mid-level output ``tau_adj`` can be replaced.
-
-    With ``override_nm`` set, every SEA tick takes that torque instead of ``tau_cmd * k_pyl``;
-    the watchdog scale, the torque and torque-rate limits, the SEA loop and the motor model
-    act on it as on the law's output. ``None`` restores the law.
-    """
-
-    def __init__(self, *args, **kwargs) -> None:
-        self.override_nm: float | None = None
-        self._tau_adj_law = 0.0
-        super().__init__(*args, **kwargs)
-
-    @property
-    def tau_adj(self) -> float:  # read by the SEA tick (and the log)
-        return self._tau_adj_law if self.override_nm is None else self.override_nm
-
-    @tau_adj.setter
-    def tau_adj(self, value: float) -> None:  # written by the mid-level tick and reset
-        self._tau_adj_law = value
-
-
 class ActionDrive(ControllerDrive):
     """The controller drive of the env: reports the env's payload class to the controller."""
 
@@ -184,23 +164,30 @@ class ActionDrive(ControllerDrive):
         self.ctl.set_payload_class(self.reported_class)
 
 
-class _EnvTrial(Trial):
-    """A Trial that is restarted every episode: the floor-sink calibration is done once, and
-    the 200 Hz log is kept only when ``record`` is set."""
+class _StepCosts:
+    """Observer of the env's trial (its ``after_step`` hook): sums the effort and interaction
+    costs over the physics steps of one env step. Idle outside :meth:`LiftEnv.step`."""
 
-    record = False
-    _sink_cache = None
-    _policy: _ActionGain | None = None  # the gain policy the env sets (action="gain")
+    def __init__(self, env: LiftEnv) -> None:
+        self.env = env
+        self.armed = False
+        self.begin()
 
-    def _calibrate_sink(self):
-        if self._sink_cache is None:
-            self._sink_cache = super()._calibrate_sink()
-        return self._sink_cache
+    def begin(self) -> None:
+        self.effort = self.interaction = 0.0
+        self.n = 0
 
-    def start(self, *, preroll_s: float = 0.5) -> None:
-        super().start(preroll_s=preroll_s)
-        if not self.record:
-            self.n_log = 0  # no log rows (finish() is then meaningless)
+    def after_step(self, trial: Trial) -> None:
+        if not self.armed:
+            return
+        env, d = self.env, trial.data
+        mom = d.qfrc_actuator[env._moment_v]  # minus the extension moments; squared anyway
+        self.effort += float(mom @ mom)
+        if d.nefc < env._comfort_nefc_min:  # the rows moved: find them again
+            env._find_comfort_rows()
+        f = d.efc_force[env._comfort_rows]
+        self.interaction += float(f @ f)
+        self.n += 1
 
 
 class LiftEnv(gym.Env):
@@ -307,11 +294,14 @@ class LiftEnv(gym.Env):
         )
         self.observation_space = spaces.Box(OBS_LOW.copy(), OBS_HIGH.copy(), dtype=np.float32)
 
-        # built lazily (reset): the calibration, and one scene per payload
+        # built lazily (reset): the calibration, and one scene per payload (its trial restarted
+        # every episode, with the floor sink calibrated at its first start)
         self.calibration: Calibration | None = None
-        self._trials: dict[float, _EnvTrial] = {}
-        self.trial: _EnvTrial | None = None
-        self.ctl: OverridableController | None = None
+        self._trials: dict[float, Trial] = {}
+        self._sinks: dict[float, tuple[float, float]] = {}
+        self._costs = _StepCosts(self)
+        self.trial: Trial | None = None
+        self.ctl: ExoController | None = None
         self._over = True
 
     # -- construction ------------------------------------------------------------------------
@@ -320,7 +310,7 @@ class LiftEnv(gym.Env):
             self.calibration = calibrate(self.subject, self.law, self.motion_seed)
         return self.calibration
 
-    def _trial_for(self, payload_kg: float) -> _EnvTrial:
+    def _trial_for(self, payload_kg: float) -> Trial:
         tr = self._trials.get(payload_kg)
         if tr is None:
             spec = TrialSpec(
@@ -333,7 +323,7 @@ class LiftEnv(gym.Env):
             )
             calib = self._calibrate()
             gain_policy = _ActionGain()
-            ctl = OverridableController(
+            ctl = ExoController(
                 self.law,
                 physics_dt=spec.physics_dt_s,
                 ablations=self.ablations,
@@ -343,13 +333,11 @@ class LiftEnv(gym.Env):
                 policy=gain_policy if self.action_kind == "gain" else "adaptive",
                 log=self.record,
             )
-            tr = _EnvTrial(spec, ActionDrive(ctl))
-            tr.record = self.record
-            tr._policy = gain_policy
+            tr = Trial(spec, ActionDrive(ctl), observers=[self._costs], record=self.record)
             self._trials[payload_kg] = tr
         return tr
 
-    def _index(self, tr: _EnvTrial) -> None:
+    def _index(self, tr: Trial) -> None:
         m = tr.model
         self._n_sub = self.ctl.rates.every("mid_hz") * self.action_repeat
         self._dt_env = self._n_sub * tr.spec.physics_dt_s
@@ -360,7 +348,7 @@ class LiftEnv(gym.Env):
         self._mg = s.mass_kg * GRAVITY
         self._rate_limit = self.ctl.limits.max_torque_rate_nm_s
         if self.effort == "activations":
-            from exolift.experiments.muscles import SO_JOINTS
+            from exolift.experiments.biomechanics.muscles import SO_JOINTS
 
             self._so_v = np.array([m.joint("human/" + j).dofadr[0] for j in SO_JOINTS])
 
@@ -396,7 +384,8 @@ class LiftEnv(gym.Env):
         # no assistance during the pre-roll; the pre-roll is a whole number of control periods
         self._set_action(0.0)
         n_pre = int(round(self.preroll_s / tr.spec.physics_dt_s / self._n_sub)) * self._n_sub
-        tr.start(preroll_s=n_pre * tr.spec.physics_dt_s)
+        tr.start(preroll_s=n_pre * tr.spec.physics_dt_s, sink_m=self._sinks.get(payload))
+        self._sinks[payload] = tr.sink_m
         self._duration_s = tr.reference.duration_s
         if self.max_episode_s is not None:
             self._duration_s = min(self._duration_s, self.max_episode_s)
@@ -408,10 +397,10 @@ class LiftEnv(gym.Env):
 
     def _set_action(self, value: float) -> None:
         if self.action_kind == "gain":
-            self.trial._policy.value = value
-            self.ctl.override_nm = None
+            self.ctl.policy.value = value  # the controller's policy is the env's _ActionGain
+            self.ctl.override_tau_adj(None)
         else:
-            self.ctl.override_nm = value
+            self.ctl.override_tau_adj(value)
 
     def step(self, action):
         if self.trial is None or self._over:
@@ -422,30 +411,26 @@ class LiftEnv(gym.Env):
         lo, hi = float(self.action_space.low[0]), float(self.action_space.high[0])
         value = min(max(float(a[0]), lo), hi)
         self._set_action(value)
-        tr, ctl, d = self.trial, self.ctl, self.trial.data
+        tr, ctl = self.trial, self.ctl
         tau_ref0 = ctl.tau_ref
-        mv = self._moment_v
-        effort_sum = inter_sum = 0.0
-        n = 0
+        costs = self._costs  # summed by its after_step hook, once per physics step
+        costs.begin()
+        costs.armed = True
         divergence = None
         try:
             for _ in range(self._n_sub):
                 if tr.done:
                     break
                 tr.step()
-                n += 1
-                mom = d.qfrc_actuator[mv]  # minus the extension moments; squared anyway
-                effort_sum += float(mom @ mom)
-                if d.nefc < self._comfort_nefc_min:  # the rows moved: find them again
-                    self._find_comfort_rows()
-                f = d.efc_force[self._comfort_rows]
-                inter_sum += float(f @ f)
-            if n and not self._comfort_rows_ok():
+            if costs.n and not self._comfort_rows_ok():
                 self._find_comfort_rows()
         except DivergenceError as exc:
             divergence = str(exc)
+        finally:
+            costs.armed = False
+        effort_sum, inter_sum = costs.effort, costs.interaction
         self._steps += 1
-        n = max(n, 1)
+        n = max(costs.n, 1)
         w = self.weights
         if self.effort == "moments":
             effort_cost = effort_sum / n / self._mgh**2
@@ -505,8 +490,8 @@ class LiftEnv(gym.Env):
         )
 
     def _activation_cost(self) -> float:
-        from exolift.experiments.muscles import RESERVE_SCALE_NM, muscle_gains
-        from exolift.experiments.static_opt import solve
+        from exolift.experiments.biomechanics.muscles import RESERVE_SCALE_NM, muscle_gains
+        from exolift.experiments.biomechanics.static_opt import solve
 
         tr, d = self.trial, self.trial.data
         gains, passive = muscle_gains(tr.model, d.qpos[None].copy(), d.qvel[None].copy())
@@ -558,7 +543,7 @@ class LiftEnv(gym.Env):
         (gain), or ``k_pyl * tau_cmd`` of the latest law output (torque, one period old)."""
         if self.trial is None:
             raise ExoliftError("call reset() first")
-        k = self.ctl.payload_gains.level(("light", "medium", "heavy")[self._reported])
+        k = self.ctl.payload_gains.level(PAYLOAD_CLASSES[self._reported])
         if self.action_kind == "gain":
             v = k
         else:
@@ -579,12 +564,3 @@ class LiftEnv(gym.Env):
         self.trial = None
         self.ctl = None
         self._over = True
-
-
-def register() -> None:
-    """Register :data:`ENV_ID` (idempotent)."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="exolift.experiments.gym_env:LiftEnv")
-
-
-register()

@@ -1,6 +1,7 @@
 """``exolift perception {dataset,train,eval}``: synthetic data, training, evaluation.
 
-The lead wires this in with ``perception.cli.add_parser(subparsers)``. Outputs are written
+Wired into ``exolift`` by :mod:`experiments.cli.main` (``add_parser(subparsers)``); uses only
+the public API of ``perception`` (dataset, train, models, classifier). Outputs are written
 atomically (a temporary folder renamed into place when complete).
 """
 
@@ -17,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from exolift.errors import ExoliftError  # noqa: E402
 
-__all__ = ["add_parser", "main"]
+__all__ = ["add_parser"]
 
 
 class PerceptionCliError(ExoliftError):
@@ -157,7 +158,7 @@ def _bar(total: int, desc: str):
 
 
 def _run_dataset(args) -> int:
-    from exolift.experiments.io import atomic_dir
+    from exolift.io import atomic_dir
     from exolift.perception.dataset import DatasetConfig, generate
 
     if args.views_per_scene < 1 or args.workers < 1:
@@ -187,7 +188,7 @@ def _run_dataset(args) -> int:
 def _run_train(args) -> int:
     import torch
 
-    from exolift.experiments.io import atomic_dir
+    from exolift.io import atomic_dir
     from exolift.perception import train as tr
 
     torch.manual_seed(args.seed)
@@ -256,14 +257,14 @@ def _run_train(args) -> int:
 def _run_eval(args) -> int:
     import torch
 
-    from exolift.experiments.io import atomic_dir
+    from exolift.io import atomic_dir
     from exolift.perception import dataset as ds
     from exolift.perception import train as tr
-    from exolift.perception.classifier import HEADS
+    from exolift.perception.classifier import HEADS, crops_to_input
     from exolift.perception.models import load_models
 
     torch.manual_seed(args.seed)
-    test = tr._concat([ds.load(d, "test") for d in args.data])
+    test = tr.concat_splits([ds.load(d, "test") for d in args.data])
     out = {"seed": args.seed, "weights": str(args.weights or "shipped"), "classifiers": {}}
     with atomic_dir(args.out) as tmp:
         for head in HEADS:
@@ -272,15 +273,15 @@ def _run_eval(args) -> int:
                 out["detector"] = tr.evaluate_detector(
                     det.backbone, det.head, test["rgb"], test["labels"]
                 )
-            crops, geom, y = tr._crop_arrays(test)
+            crops, geom, y = tr.crop_arrays(test)
             with torch.no_grad():
                 logits = torch.cat(
                     [
-                        cls(tr.crops_to_input(crops[i : i + 64]), geom[i : i + 64])
+                        cls(crops_to_input(crops[i : i + 64]), geom[i : i + 64])
                         for i in range(0, len(crops), 64)
                     ]
                 )
-            out["classifiers"][head] = tr._accuracy(logits, y, test["crop_meta"])
+            out["classifiers"][head] = tr.accuracy_metrics(logits, y, test["crop_meta"])
         (tmp / "metrics.json").write_text(json.dumps(out, indent=2))
     d = out["detector"]
     print(f"detector AP@0.5 held out: {d['ap50_all']:.3f} (in ToF range {d['ap50_in_range']:.3f})")
@@ -311,20 +312,3 @@ def _print_metrics(m: dict) -> None:
                 + ", ".join(f"{a:.2f}" for a in t["accuracy_per_class"])
                 + f"; latch range {t['accuracy_latch_range']:.3f}, n={t['n_latch_range']})"
             )
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m perception.cli perception ...``) until the lead wires it."""
-    parser = argparse.ArgumentParser(prog="exolift")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except ExoliftError as exc:
-        print(f"exolift: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

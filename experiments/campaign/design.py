@@ -1,0 +1,204 @@
+"""A campaign's design: protocol, conditions, subjects, seeds, and the trial list it plans.
+
+Trial ids and seeds depend only on the design, never on the order trials run in or on the
+number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from exolift.errors import ExoliftError
+from exolift.vocabulary import (
+    CONDITIONS,
+    LEVELS,
+    PAYLOADS_KG,
+    PROTOCOLS,
+    VALIDATION_CONDITIONS,
+)
+
+FORMAT = 1
+
+
+DESIGNS = ("full", "fractional")
+
+
+#: Fixed order of the conditions in the seed derivation (never reorder: it changes seeds).
+_SEED_CONDITIONS = CONDITIONS
+
+
+#: The paper's fractional-factorial baseline design: the corners (low/strong x 5/15 kg), the
+#: midpoint (medium, 10 kg) and the three no-exoskeleton baselines: 8 of the 12 conditions.
+FRACTIONAL_CONDITIONS: tuple[tuple[str, float], ...] = (
+    ("no_exo", 5.0),
+    ("no_exo", 10.0),
+    ("no_exo", 15.0),
+    ("low", 5.0),
+    ("low", 15.0),
+    ("strong", 5.0),
+    ("strong", 15.0),
+    ("medium", 10.0),
+)
+
+
+#: Normalised assistance A in [-1, 1] over the subject's [low, strong] (docs/analysis.md).
+ASSISTANCE = {"low": -1.0, "medium": 0.0, "strong": 1.0, "static": -1.0}
+
+
+DEFAULT_SUBJECTS = 12
+
+
+class CampaignError(ExoliftError):
+    """Bad campaign input or a folder that cannot be used (one line, shown by the CLI)."""
+
+
+@dataclass(frozen=True)
+class CampaignDesign:
+    """What a campaign runs; stored in ``campaign.json`` and compared on ``--resume``."""
+
+    protocol: str = "baseline"
+    design: str = "full"
+    subjects: int = DEFAULT_SUBJECTS
+    seed: int = 0
+    cohort_seed: int = 0
+    perception: str = "oracle"
+    duration_s: float | None = None  # baseline acquisition (None: MotionParams default, 30 s)
+    cycles: int | None = None  # baseline lifting cycles (None: 7)
+    rounds: int | None = None  # validation rounds (None: 3)
+    held_out_boxes: bool = False  # validation boxes of the held-out types and layouts
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise CampaignError(f"unknown protocol {self.protocol!r}; use baseline or validation")
+        if self.design not in DESIGNS:
+            raise CampaignError(f"unknown design {self.design!r}; use full or fractional")
+        if self.design == "fractional" and self.protocol != "baseline":
+            raise CampaignError("--design fractional applies to the baseline protocol only")
+        if not isinstance(self.subjects, int) or self.subjects < 1:
+            raise CampaignError(f"--subjects must be at least 1, got {self.subjects}")
+        from exolift.experiments.trial.options import PERCEPTION_MODES
+
+        if self.perception not in PERCEPTION_MODES:
+            raise CampaignError(
+                f"unknown perception {self.perception!r}; use {', '.join(PERCEPTION_MODES)}"
+            )
+        if self.duration_s is not None and not (
+            math.isfinite(self.duration_s) and self.duration_s > 0
+        ):
+            raise CampaignError(f"--duration-s must be a positive number, got {self.duration_s}")
+        if self.cycles is not None and self.cycles < 1:
+            raise CampaignError(f"--cycles must be at least 1, got {self.cycles}")
+        if self.rounds is not None and self.rounds < 1:
+            raise CampaignError(f"--rounds must be at least 1, got {self.rounds}")
+
+    def motion(self):
+        """The trials' :class:`sim.motion.MotionParams`."""
+        from exolift.sim.motion import MotionParams
+
+        kw = {}
+        if self.duration_s is not None:
+            kw["duration_s"] = float(self.duration_s)
+        if self.cycles is not None:
+            kw["cycles"] = int(self.cycles)
+        if self.rounds is not None:
+            kw["rounds"] = int(self.rounds)
+        return MotionParams(**kw)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CampaignDesign:
+        names = set(cls.__dataclass_fields__)
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass(frozen=True)
+class TrialTask:
+    """One trial of the plan."""
+
+    trial_id: str
+    subject: int
+    subject_id: str
+    condition: str
+    payload_kg: float | None  # None for a validation trial (it lifts all three boxes)
+    seed: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def conditions(design: CampaignDesign) -> list[tuple[str, float | None]]:
+    """(condition, payload) per subject, in a fixed order."""
+    if design.protocol == "validation":
+        return [(c, None) for c in VALIDATION_CONDITIONS]
+    if design.design == "fractional":
+        return list(FRACTIONAL_CONDITIONS)
+    return [("no_exo", kg) for kg in PAYLOADS_KG] + [
+        (lvl, kg) for lvl in LEVELS for kg in PAYLOADS_KG
+    ]
+
+
+def trial_id(protocol: str, subject: int, condition: str, payload_kg: float | None) -> str:
+    """``baseline-s03-strong-15kg`` / ``validation-s03-adaptive``: the trial folder's name."""
+    base = f"{protocol}-s{subject:02d}-{condition}"
+    return base if payload_kg is None else f"{base}-{payload_kg:g}kg"
+
+
+def trial_seed(
+    campaign_seed: int, protocol: str, subject: int, condition: str, payload_kg: float | None
+) -> int:
+    """A 31-bit seed from (campaign seed, protocol, subject, condition, payload) only."""
+    ss = np.random.SeedSequence(
+        [
+            int(campaign_seed),
+            PROTOCOLS.index(protocol),
+            int(subject),
+            _SEED_CONDITIONS.index(condition),
+            0 if payload_kg is None else int(round(payload_kg * 10)),
+            0x5EED,
+        ]
+    )
+    return int(ss.generate_state(1, dtype=np.uint32)[0] & 0x7FFFFFFF)
+
+
+def plan(design: CampaignDesign) -> list[TrialTask]:
+    """Every trial of the design, subject by subject."""
+    tasks = []
+    for n in range(design.subjects):
+        for cond, kg in conditions(design):
+            tasks.append(
+                TrialTask(
+                    trial_id=trial_id(design.protocol, n, cond, kg),
+                    subject=n,
+                    subject_id=f"s{n:02d}",
+                    condition=cond,
+                    payload_kg=kg,
+                    seed=trial_seed(design.seed, design.protocol, n, cond, kg),
+                )
+            )
+    return tasks
+
+
+def preflight(design: CampaignDesign) -> None:
+    """Check that the shortened motion fits (one line, before any worker starts)."""
+    if design.protocol != "baseline":
+        design.motion()
+        return
+    from exolift.experiments.campaign.cohort import virtual_subject
+    from exolift.sim.boxes import load_catalogue
+    from exolift.sim.motion import baseline_reference
+
+    cat = load_catalogue()
+    types, _ = cat.split(held_out=False)
+    layout = cat.layout(cat.layouts_for(10.0, held_out=False)[0])
+    baseline_reference(
+        virtual_subject(0, cohort_seed=design.cohort_seed),
+        box_type=cat.box_type(types[0]),
+        box_mass_kg=layout.payload_kg,
+        params=design.motion(),
+        rng=np.random.default_rng([design.seed, 1]),
+    )

@@ -1,0 +1,271 @@
+"""``exolift campaign``: many trials of a virtual cohort, in parallel, resumable; and the
+campaign's tables (``results.parquet``, ``decisions.parquet``) for the analysis.
+
+A campaign folder (docs/campaigns.md):
+
+* ``campaign.json``: the design (protocol, design, subjects, seeds, perception, motion
+  settings), and each trial's subject, condition, payload, seed and status
+  (``pending`` / ``running`` / ``done`` / ``failed`` with its one-line error); rewritten
+  atomically after every change.
+* ``trials/<trial_id>/``: one trial folder each (``summary.json``, ``timeseries.parquet``),
+  written atomically by :func:`exolift.experiments.trial.write_trial`.
+* ``results.parquet`` (+ ``decisions.parquet`` for the validation), then the analysis
+  (``optimization.json`` / ``stats.json``, ``report.md``, ``figures/``).
+
+Trial ids and seeds depend only on (campaign seed, subject, condition, payload), never on the
+order trials run in or on the number of workers, so a resumed or re-run campaign with the same
+design gives the same trials. Where the trials run is a :mod:`.backends` backend.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from exolift.errors import ExoliftError
+from exolift.experiments.campaign.backends import Backend
+from exolift.experiments.campaign.design import CampaignDesign, TrialTask, plan, preflight
+from exolift.experiments.campaign.state import (
+    _clean_debris,
+    _now,
+    load_campaign,
+    one_line,
+    open_campaign,
+    trial_complete,
+    write_files_atomic,
+)
+from exolift.experiments.campaign.tables import build_and_analyse
+
+
+def default_trial_fn(spec, opts):
+    """The real trial (:func:`experiments.run_trial.run_trial`)."""
+    from exolift.experiments.trial.run import run_trial
+
+    return run_trial(spec, opts)
+
+
+def task_spec(task: dict, design: dict):
+    """The :class:`TrialSpec` and :class:`TrialOptions` of a planned trial."""
+    from exolift.experiments.campaign.cohort import virtual_subject
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.spec import TrialSpec
+
+    d = CampaignDesign.from_dict(design)
+    motion = d.motion()
+    opts = TrialOptions(perception=d.perception)
+    spec = TrialSpec(
+        protocol=d.protocol,
+        condition=task["condition"],
+        payload_kg=10.0 if task["payload_kg"] is None else float(task["payload_kg"]),
+        subject=virtual_subject(task["subject"], cohort_seed=d.cohort_seed),
+        seed=int(task["seed"]),
+        motion=motion,
+        held_out_boxes=d.held_out_boxes,
+    )
+    return spec, opts
+
+
+def execute_trial(
+    task: dict, design: dict, trials_dir: str | None, trial_fn: Callable | None = None
+) -> dict:
+    """Run one trial in a worker; never raises for a failed trial.
+
+    ``trials_dir`` given: the worker writes ``trials_dir/<trial_id>/`` itself. ``None``: it
+    returns the folder's files as ``{"files": {name: bytes}}`` for the driver to write (Ray).
+    Returns ``{"trial_id", "status": "done" | "failed", "error", "wall_s", "files"}``.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    t0 = time.perf_counter()
+    tid = task["trial_id"]
+    try:
+        from exolift.experiments.trial.outputs import write_trial
+
+        spec, opts = task_spec(task, design)
+        run = (trial_fn or default_trial_fn)(spec, opts)
+        files = None
+        if trials_dir is not None:
+            write_trial(Path(trials_dir) / tid, run)
+        else:
+            with tempfile.TemporaryDirectory(prefix="exolift-trial-") as tmp:
+                out = Path(tmp) / tid
+                write_trial(out, run)
+                files = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+        return {
+            "trial_id": tid,
+            "status": "done",
+            "error": None,
+            "wall_s": time.perf_counter() - t0,
+            "files": files,
+        }
+    except Exception as exc:  # noqa: BLE001 - a failed trial is a result, not a crash
+        return {
+            "trial_id": tid,
+            "status": "failed",
+            "error": one_line(exc),
+            "wall_s": time.perf_counter() - t0,
+            "files": None,
+        }
+
+
+@dataclass
+class CampaignOutcome:
+    out: Path
+    total: int
+    skipped: int
+    done: int
+    failed: int
+    wall_s: float
+    failures: dict[str, str]
+    analysis_error: str | None = None
+    written: list[Path] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.failed == 0 and self.analysis_error is None
+
+
+def run_campaign(
+    out: str | Path,
+    design: CampaignDesign,
+    backend: Backend,
+    *,
+    resume: bool = False,
+    trial_fn: Callable | None = None,
+    analyse: bool = True,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> CampaignOutcome:
+    """Run (or finish, with ``resume``) the campaign of ``design`` in ``out`` on ``backend``.
+
+    Failed trials are recorded in ``campaign.json`` and do not stop the others. Afterwards
+    ``results.parquet`` is built and, with ``analyse``, the analysis and report are written
+    (an analysis error is reported in the outcome, the trial folders stay).
+    ``stop_after``: stop submitting after that many trials finished (for tests of resume).
+    """
+    from exolift.experiments.progress import Progress
+
+    out = Path(out)
+    t0 = time.perf_counter()
+    preflight(design)
+    state = open_campaign(out, design, resume=resume)
+    trials_dir = out / "trials"
+    debris = _clean_debris(trials_dir)
+    tasks = plan(design)
+    todo: list[TrialTask] = []
+    skipped = 0
+    old_trials = load_campaign(out).get("trials", {}) if resume and state.path.exists() else {}
+    for task in tasks:
+        folder = trials_dir / task.trial_id
+        prev = old_trials.get(task.trial_id, {})
+        entry = {**task.to_dict(), "status": "pending", "error": None, "wall_s": None}
+        if resume and trial_complete(folder):
+            entry.update(status="done", wall_s=prev.get("wall_s"))
+            skipped += 1
+        else:
+            if folder.exists():
+                shutil.rmtree(folder)
+            todo.append(task)
+        state.trials[task.trial_id] = entry
+    state.history.append(
+        {
+            "at": _now(),
+            "action": "resume" if resume else "start",
+            "backend": backend.name,
+            "workers": backend.workers,
+            "to_run": len(todo),
+            "skipped_done": skipped,
+            "removed_debris": debris,
+        }
+    )
+    state.save()
+    design_d = design.to_dict()
+    dest = None if backend.ships_files else str(trials_dir)
+    failures: dict[str, str] = {}
+    n_done = 0
+    finished = 0
+    import concurrent.futures as cf
+
+    in_flight: dict[cf.Future, TrialTask] = {}
+    queue = list(todo)
+    label = f"campaign {design.protocol} ({len(todo)} trials, {backend.workers} workers)"
+    bar_cm = Progress(label, total=max(1, len(todo))) if progress else _NoProgress()
+    try:
+        with bar_cm as bar:
+            while queue or in_flight:
+                while (
+                    queue
+                    and len(in_flight) < backend.workers
+                    and (stop_after is None or finished + len(in_flight) < stop_after)
+                ):
+                    task = queue.pop(0)
+                    state.set(task.trial_id, status="running", started=_now())
+                    try:
+                        fut = backend.submit(
+                            execute_trial, task.to_dict(), design_d, dest, trial_fn
+                        )
+                    except Exception as exc:  # noqa: BLE001 - e.g. a broken pool
+                        fut = cf.Future()
+                        fut.set_exception(exc)
+                    in_flight[fut] = task
+                if not in_flight:
+                    break
+                done, _ = cf.wait(list(in_flight), return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    task = in_flight.pop(fut)
+                    try:
+                        res = fut.result()
+                        if res["status"] == "done" and res.get("files") is not None:
+                            write_files_atomic(trials_dir / task.trial_id, res["files"])
+                    except Exception as exc:  # noqa: BLE001 - worker crash, ray error
+                        res = {"status": "failed", "error": one_line(exc), "wall_s": None}
+                    finished += 1
+                    if res["status"] == "done":
+                        n_done += 1
+                        state.set(task.trial_id, status="done", error=None, wall_s=res["wall_s"])
+                    else:
+                        failures[task.trial_id] = res["error"]
+                        state.set(
+                            task.trial_id, status="failed", error=res["error"], wall_s=res["wall_s"]
+                        )
+                    bar.update(finished / max(1, len(todo)))
+    except BaseException:
+        for task in in_flight.values():
+            if state.trials[task.trial_id]["status"] == "running":
+                state.trials[task.trial_id]["status"] = "pending"
+        state.save()
+        raise
+    outcome = CampaignOutcome(
+        out=out,
+        total=len(tasks),
+        skipped=skipped,
+        done=n_done,
+        failed=len(failures),
+        wall_s=time.perf_counter() - t0,
+        failures=failures,
+    )
+    state.history[-1]["wall_s"] = round(outcome.wall_s, 3)
+    state.save()
+    if stop_after is not None and queue:
+        return outcome
+    if analyse:
+        try:
+            outcome.written = build_and_analyse(out)
+        except ExoliftError as exc:
+            outcome.analysis_error = str(exc)
+    return outcome
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def update(self, fraction: float) -> None:
+        return None

@@ -1,0 +1,215 @@
+"""``exolift demo``, ``exolift campaign`` and ``exolift report``: many trials and their analysis."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from exolift.vocabulary import PERCEPTION_MODES, PROTOCOLS
+
+
+def add_demo_parser(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the main job: a small validation campaign with report, figures and a video",
+        description="Two virtual subjects walk to three boxes (5/10/15 kg) and lift each: no "
+        "exoskeleton vs static vs adaptive assistance driven by the rendered hip camera; "
+        "report, figures, statistics and one trial video. A few minutes on 2 cores.",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder")
+    p.add_argument("--subjects", type=int, default=2, help="virtual subjects (default 2)")
+    p.add_argument("--rounds", type=int, default=1, help="rounds of the protocol (default 1)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default 2)")
+    p.add_argument("--perception", choices=PERCEPTION_MODES, default="vision")
+    p.add_argument("--no-video", action="store_true", help="skip the trial video")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted demo")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from exolift.experiments.demo import run_demo
+
+    info = run_demo(
+        args.out,
+        subjects=args.subjects,
+        rounds=args.rounds,
+        workers=args.workers,
+        perception=args.perception,
+        video=not args.no_video,
+        resume=args.resume,
+    )
+    tr = info["trials"]
+    print(
+        f"demo: {tr['done'] + tr['skipped']} of {tr['total']} trials in "
+        f"{info['wall_s']['total']:.0f} s"
+    )
+    for what, where in info["made"].items():
+        print(f"  {what:9s} {where}")
+    if info["analysis_error"]:
+        print(f"exolift: error: analysis: {info['analysis_error']}", file=sys.stderr)
+    if tr["failed"]:
+        for tid, err in info["failures"].items():
+            print(f"  failed {tid}: {err}", file=sys.stderr)
+        return 1
+    return 0 if not info["analysis_error"] else 1
+
+
+def add_campaign_parser(sub) -> None:
+    p = sub.add_parser(
+        "campaign",
+        help="run a virtual cohort's trials in parallel (resumable), then the analysis and report",
+        description="A campaign: every trial of the paper's baseline study (stoop lifting, "
+        "3 no-exoskeleton + 3 levels x 3 payloads, or the 8-condition fractional design) or of "
+        "the validation study (no exoskeleton, static, adaptive) for N virtual subjects; each "
+        "trial written atomically to DIR/trials/<trial_id>/, campaign.json tracking each "
+        "trial's status, then results.parquet, the analysis and report.md (docs/campaigns.md).",
+    )
+    p.add_argument("protocol", choices=PROTOCOLS)
+    p.add_argument("--subjects", type=int, default=12, help="virtual subjects (default 12)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="trials at once (default: this machine's CPU count; the cluster's CPUs with ray)",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local worker processes (spawn) or Ray tasks (pip install exolift[ray])",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="Ray cluster address for --backend ray (default: $RAY_ADDRESS, else a "
+        "local Ray instance)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="finish the campaign in --out: skip finished trials, redo the others",
+    )
+    p.add_argument(
+        "--design",
+        choices=("full", "fractional"),
+        default="full",
+        help="baseline: all 12 conditions or the paper's 8-condition fractional design",
+    )
+    p.add_argument(
+        "--perception",
+        choices=PERCEPTION_MODES,
+        default="oracle",
+        help="payload class source of the adaptive trials (default: oracle)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="campaign seed (every trial's seed "
+        "derives from it, the subject, condition and payload)",
+    )
+    p.add_argument("--cohort-seed", type=int, default=0, help="seed of the virtual cohort")
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="baseline acquisition length (default 30 s; shorter for demos/tests)",
+    )
+    p.add_argument("--cycles", type=int, default=None, help="baseline lifting cycles (default 7)")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="validation rounds, each box lifted once per round (default 3)",
+    )
+    p.add_argument(
+        "--held-out-boxes",
+        action="store_true",
+        help="validation boxes of the types and layouts the vision models never trained on",
+    )
+    p.add_argument(
+        "--no-report",
+        action="store_true",
+        help="stop after results.parquet (no analysis or report)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="campaign folder")
+    p.set_defaults(func=_run_campaign)
+
+
+def _run_campaign(args) -> int:
+    from exolift.experiments.campaign.backends import make_backend
+    from exolift.experiments.campaign.design import CampaignDesign
+    from exolift.experiments.campaign.runner import run_campaign
+    from exolift.experiments.campaign.tables import build_results
+
+    design = CampaignDesign(
+        protocol=args.protocol,
+        design=args.design,
+        subjects=args.subjects,
+        seed=args.seed,
+        cohort_seed=args.cohort_seed,
+        perception=args.perception,
+        duration_s=args.duration_s,
+        cycles=args.cycles,
+        rounds=args.rounds,
+        held_out_boxes=args.held_out_boxes,
+    )
+    workers = args.workers
+    if workers is not None and workers < 1:
+        from exolift.experiments.campaign.backends import BackendError
+
+        raise BackendError(f"--workers must be at least 1, got {workers}")
+    with make_backend(args.backend, workers, ray_address=args.ray_address) as backend:
+        res = run_campaign(
+            args.out, design, backend, resume=args.resume, analyse=not args.no_report
+        )
+    if args.no_report and res.done + res.skipped > 0:
+        try:
+            build_results(args.out)
+        except Exception as exc:  # noqa: BLE001 - reported below as the analysis error
+            res.analysis_error = str(exc)
+    print(
+        f"campaign {args.protocol} in {args.out}: {res.done} run, {res.skipped} already done, "
+        f"{res.failed} failed of {res.total} trials in {res.wall_s:.0f} s"
+    )
+    for tid, err in sorted(res.failures.items()):
+        print(f"  failed {tid}: {err}", file=sys.stderr)
+    if res.analysis_error:
+        print(f"exolift: error: analysis: {res.analysis_error}", file=sys.stderr)
+    elif not args.no_report and (args.out / "report.md").exists():
+        print(f"report: {args.out / 'report.md'}")
+    if res.failed:
+        print(
+            f"exolift: error: {res.failed} trial(s) failed (see campaign.json); "
+            "rerun with --resume to retry them",
+            file=sys.stderr,
+        )
+    return 0 if res.ok else 1
+
+
+def add_report_parser(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="(re)build results.parquet if missing and write the analysis and report.md",
+        description="The analysis (optimization.json / stats.json) and report.md with figures "
+        "of an existing campaign folder; results.parquet is built from the trial folders if "
+        "missing (or always with --rebuild).",
+    )
+    p.add_argument("dir", type=Path, help="campaign folder")
+    p.add_argument(
+        "--rebuild",
+        action="store_true",
+        help="rebuild results.parquet from the trial folders even if it exists",
+    )
+    p.set_defaults(func=_run_report)
+
+
+def _run_report(args) -> int:
+    from exolift.experiments.campaign.design import CampaignError
+    from exolift.experiments.campaign.tables import build_and_analyse
+
+    if not args.dir.is_dir():
+        raise CampaignError(f"{args.dir} is not a folder; pass a campaign folder")
+    files = build_and_analyse(args.dir, rebuild=args.rebuild)
+    print(f"wrote {len(files)} files in {args.dir}; report: {args.dir / 'report.md'}")
+    return 0

@@ -1,0 +1,1 @@
+"""Looking at a trial: headless videos (:mod:`.video`) and rerun recordings (:mod:`.rerun_log`)."""

@@ -1,0 +1,171 @@
+"""What drives the exoskeleton in a trial.
+
+:class:`ExoDrive` and its kinds: none (``no_exo``), a prescribed ideal hip torque, and the
+paper's controller cascade (:class:`ControllerDrive`, built by :func:`make_drive`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import mujoco
+import numpy as np
+
+from exolift.controllers.cascade import CONTRACT_COLUMNS, ExoController
+from exolift.controllers.imu import ImuConfig
+from exolift.controllers.law import (
+    PayloadGains,
+    policy_for_condition,
+)
+from exolift.experiments.trial.calibration import calibrate_subject
+from exolift.experiments.trial.options import TrialOptions
+from exolift.experiments.trial.spec import TrialSpec
+from exolift.sim.scene import EXO_PREFIX
+
+if TYPE_CHECKING:
+    from exolift.experiments.trial.engine import Trial
+
+
+class ExoDrive:
+    """What drives the exoskeleton. Subclasses set actuator controls each physics step."""
+
+    columns: tuple[str, ...] = ()
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData, trial: Trial) -> None:
+        self.model, self.data, self.trial = model, data, trial
+
+    def control(self, t: float) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def log(self) -> dict[str, float]:
+        return {}
+
+    def parameters(self) -> dict:
+        return {}
+
+    def faults(self) -> list[dict]:
+        return []
+
+    def payload_class_est(self) -> int:
+        return -1
+
+
+class NoDrive(ExoDrive):
+    def control(self, t: float) -> None:
+        return None
+
+
+class PrescribedHipTorque(ExoDrive):
+    """Ideal hip torque sources driven by a prescribed profile of the true trunk flexion.
+
+    ``tau = peak_nm * clip(sin(theta_trunk), 0, 1)`` split evenly over both hips (extension),
+    applied exactly between the exoskeleton's frame and thigh links (no SEA).
+    """
+
+    def __init__(self, peak_nm: float = 20.0) -> None:
+        self.peak_nm = peak_nm
+        self._tau = 0.0
+
+    def bind(self, model, data, trial) -> None:
+        super().bind(model, data, trial)
+        self.act = [model.actuator(EXO_PREFIX + f"ideal_hip_{s}").id for s in ("l", "r")]
+
+    def control(self, t: float) -> None:
+        theta = self.trial.trunk_flexion()
+        self._tau = self.peak_nm * min(max(math.sin(theta), 0.0), 1.0)
+        for a in self.act:
+            self.data.ctrl[a] = 0.5 * self._tau
+
+    def log(self) -> dict[str, float]:
+        return {"tau_adj_nm": self._tau}
+
+    def parameters(self) -> dict:
+        return {"drive": "prescribed", "peak_nm": self.peak_nm, "ablations": ["sea"]}
+
+
+class ControllerDrive(ExoDrive):
+    """The controller cascade driving the SEA (or the ideal source with ``--ablate sea``),
+    fed the payload class by a perception source (adaptive) or by none (static levels)."""
+
+    columns = CONTRACT_COLUMNS
+
+    def __init__(self, controller: ExoController, perception=None) -> None:
+        self.ctl = controller
+        self.perception = perception
+        self._class = -1
+        self._after_release = False
+
+    def bind(self, model, data, trial) -> None:
+        super().bind(model, data, trial)
+        self.ctl.reset()
+        self.ctl.bind(model)
+
+    def control(self, t: float) -> None:
+        if self.perception is not None:
+            target = self.trial.reference.target_at(t)
+            # the box is put down: the latch ends, and stays off until the subject heads for
+            # the next box (it must not latch on the box it just put down)
+            if self.trial.just_released:
+                self._after_release = True
+            elif target is not None:
+                self._after_release = False
+            k = self.perception.update(
+                t,
+                self.data,
+                target_box=None if target is None else f"box_{target}",
+                box_released=self._after_release,
+            )
+            if k != self._class:
+                self._class = k
+                self.ctl.set_payload_class(k)
+        self.ctl.step_mujoco(self.model, self.data)
+
+    def payload_class_est(self) -> int:
+        return self._class
+
+    def log(self) -> dict[str, float]:
+        c = self.ctl
+        return {
+            "theta_est_rad": c.theta,
+            "dtheta_est_rad_s": c.thd,
+            "ddtheta_est_rad_s2": c.thdd,
+            "tau_cmd_nm": c.tau_cmd,
+            "k_pyl": c.k_pyl,
+            "tau_adj_nm": c.tau_adj,
+            "tau_spring_nm": c.tau_spring,
+            "motor_current_a": c.motor_current,
+            "dob_estimate_nm": c.dob_estimate,
+            "tau_ref_nm": c.tau_ref,
+        }
+
+    def parameters(self) -> dict:
+        return self.ctl.parameters()
+
+    def faults(self) -> list[dict]:
+        return list(self.ctl.faults)
+
+
+def make_drive(spec: TrialSpec, opts: TrialOptions):
+    """The drive and the calibration record for a condition."""
+    if not spec.exo:
+        return None, None
+    if opts.drive == "prescribed":
+        return PrescribedHipTorque(opts.prescribed_peak_nm), None
+    # a subject is calibrated once: its targets and lifts depend on the subject, not the trial
+    calib = calibrate_subject(
+        spec.subject, opts.law, motion_seed=spec.motion_seed, protocol=spec.protocol
+    )
+    gains: PayloadGains = calib.gains
+    policy = policy_for_condition(spec.condition, gains)
+    imu = ImuConfig() if opts.imu_noise else ImuConfig.ideal()
+    ctl = ExoController(
+        opts.law,
+        physics_dt=spec.physics_dt_s,
+        ablations=opts.ablations,
+        imu_config=imu,
+        seed=int(np.random.default_rng([spec.seed, 4]).integers(2**31)),
+        payload_gains=gains,
+        policy=policy,
+    )
+    return ctl, calib
