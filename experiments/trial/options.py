@@ -9,6 +9,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from exolift.controllers.faults import FaultSpec, parse_faults
 from exolift.controllers.law import LawParams
 from exolift.experiments.trial.spec import TrialError
 from exolift.sim.motion import MotionParams
@@ -42,6 +43,8 @@ class TrialOptions:
     prescribed_peak_nm: float = 20.0
     law: LawParams = field(default_factory=LawParams)
     imu_noise: bool = True
+    #: faults injected in closed loop (``[[faults]]`` tables, :mod:`exolift.controllers.faults`)
+    faults: tuple[FaultSpec, ...] = ()
     video: bool = False
     rerun: bool = False
     video_fps: float = 30.0
@@ -93,6 +96,8 @@ def load_config(path: str | Path, base: TrialOptions | None = None) -> TrialConf
     for section, table in raw.items():
         if section == "motion":
             spec["motion"] = _replace_checked(MotionParams(), table, "motion", path)
+        elif section == "faults":
+            changes["faults"] = parse_faults(table, source=str(path))
         elif section == "law":
             changes["law"] = _replace_checked(opts.law, table, "law", path)
         elif section in ("trial", "perception", "imu"):
@@ -112,7 +117,8 @@ def load_config(path: str | Path, base: TrialOptions | None = None) -> TrialConf
                 changes[key] = tuple(v) if isinstance(v, list) else v
         else:
             raise TrialError(
-                f"{path}: unknown section [{section}]; use motion, law, imu, perception or trial"
+                f"{path}: unknown section [{section}]; "
+                "use motion, law, imu, perception, trial or [[faults]]"
             )
     return TrialConfig(options=replace(opts, **changes), spec=spec)
 
