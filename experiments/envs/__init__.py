@@ -14,6 +14,10 @@ from __future__ import annotations
 
 ENV_ID = "exolift/Lift-v0"
 ENTRY_POINT = "exolift.experiments.envs.lift:LiftEnv"
+#: Env steps of the default episode (two stoop lifts at 35 bpm, 10 ms steps): the registered
+#: ``max_episode_steps`` (tests/test_gym_env.py checks it against a real episode). Pass
+#: ``gymnasium.make(..., max_episode_steps=N)`` for a longer ``motion``.
+DEFAULT_EPISODE_STEPS = 1134
 
 
 def register() -> None:
@@ -21,7 +25,7 @@ def register() -> None:
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point=ENTRY_POINT)
+        gym.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=DEFAULT_EPISODE_STEPS)
 
 
 register()

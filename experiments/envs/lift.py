@@ -44,7 +44,7 @@ from exolift.controllers.law import (
     Calibration,
     LawParams,
 )
-from exolift.errors import DivergenceError, ExoliftError
+from exolift.errors import DivergenceError, ExoliftError, InvalidInputError
 from exolift.experiments.envs import ENV_ID  # noqa: F401  (registered there; kept for callers)
 from exolift.experiments.trial.calibration import calibrate_subject
 from exolift.experiments.trial.drives import ControllerDrive
@@ -56,6 +56,7 @@ from exolift.sim.motion import PHASES, MotionParams
 from exolift.vocabulary import PAYLOAD_CLASSES, payload_class
 
 ACTIONS = ("gain", "torque")
+RENDER_MODES = ("rgb_array", "depth_array")
 GAIN_RANGE = (0.0, 1.5)
 TORQUE_RANGE_NM = (-30.0, 30.0)
 EFFORTS = ("moments", "activations")
@@ -215,10 +216,17 @@ class LiftEnv(gym.Env):
         law: mid-level law parameters.
         preroll_s: settling time before t = 0 (no assistance: k_pyl = 0 / 0 Nm).
         record: keep the trial's 200 Hz log; :meth:`trial_result` then returns the episode's
-            :class:`~experiments.trial.TrialResult` (for ``experiments.run_trial.analyse``).
+            :class:`~exolift.experiments.trial.TrialResult` (for
+            ``exolift.experiments.trial.run.analyse``).
+        render_mode: ``None``, ``"rgb_array"`` (tracking camera) or ``"depth_array"`` (hip
+            ToF depth, m); anything else raises ``ValueError``.
+        render_size: ``(width, height)`` of rendered frames, px.
     """
 
-    metadata = {"render_modes": [], "render_fps": 100}
+    #: ``rgb_array``: the third-person tracking camera; ``depth_array``: the hip ToF camera's
+    #: depth (m). One env step is one 10 ms mid-level period, so frames come at 100 Hz
+    #: (divided by ``action_repeat``).
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 100}
 
     def __init__(
         self,
@@ -240,6 +248,7 @@ class LiftEnv(gym.Env):
         preroll_s: float = 0.5,
         record: bool = False,
         render_mode: str | None = None,
+        render_size: tuple[int, int] = (320, 240),
     ) -> None:
         if action not in ACTIONS:
             raise ExoliftError(f"unknown action {action!r}; use 'gain' or 'torque'")
@@ -247,8 +256,11 @@ class LiftEnv(gym.Env):
             raise ExoliftError(f"unknown effort {effort!r}; use 'moments' or 'activations'")
         if perception not in PERCEPTIONS:
             raise ExoliftError(f"unknown perception {perception!r}; use 'oracle' or 'confusion'")
-        if render_mode is not None:
-            raise ExoliftError(f"render_mode {render_mode!r} is not supported (None only)")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise InvalidInputError(
+                f"render_mode {render_mode!r} is not supported; use None, "
+                + " or ".join(repr(m) for m in RENDER_MODES)
+            )
         payloads = tuple(float(p) for p in payloads_kg)
         bad = [p for p in payloads if p not in PAYLOADS_KG]
         if not payloads or bad:
@@ -284,6 +296,10 @@ class LiftEnv(gym.Env):
         self.preroll_s = float(preroll_s)
         self.record = bool(record)
         self.render_mode = render_mode
+        self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.metadata = {**self.metadata, "render_fps": 100 / self.action_repeat}
+        self._renderer = None
+        self._renderer_model = None
 
         if action == "gain":
             lo, hi = GAIN_RANGE
@@ -559,7 +575,40 @@ class LiftEnv(gym.Env):
             raise ExoliftError("call reset() first")
         return self.trial.finish()
 
+    def render(self):
+        """The frame of :attr:`render_mode` (``None`` without one), after the last step.
+
+        ``rgb_array``: ``(H, W, 3) uint8`` from the ``tracking`` camera; ``depth_array``:
+        ``(H, W) float32`` metres from the hip ToF camera. Rendered with the video's fast
+        settings (no shadows or reflections) at ``render_size``.
+        """
+        if self.render_mode is None:
+            return None
+        if self.trial is None:
+            raise ExoliftError("call reset() first")
+        import mujoco
+
+        from exolift.perception.sensors import TOF_CAMERA, set_shadows
+
+        model = self.trial.model
+        if self._renderer is None or self._renderer_model is not model:
+            if self._renderer is not None:
+                self._renderer.close()
+            w, h = self.render_size
+            self._renderer = mujoco.Renderer(model, height=h, width=w)
+            self._renderer_model = model
+            if self.render_mode == "depth_array":
+                self._renderer.enable_depth_rendering()
+        camera = "tracking" if self.render_mode == "rgb_array" else TOF_CAMERA
+        self._renderer.update_scene(self.trial.data, camera=camera)
+        set_shadows(self._renderer, False)
+        frame = self._renderer.render()
+        return frame.astype(np.float32) if self.render_mode == "depth_array" else frame
+
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self._trials.clear()
         self.trial = None
         self.ctl = None
