@@ -27,6 +27,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from exolift.controllers.estimation import COMPLEMENTARY_ALPHA, DERIVATIVE_TAU_S, TrunkEstimator
+from exolift.controllers.faults import FaultInjector
 from exolift.controllers.imu import ImuConfig, ImuModel
 from exolift.controllers.law import (
     AdaptivePolicy,
@@ -36,7 +37,14 @@ from exolift.controllers.law import (
     assistance_torque,
 )
 from exolift.controllers.rates import Rates
-from exolift.controllers.safety import FaultLog, SafetyLimits, TorqueLimiter, Watchdog
+from exolift.controllers.safety import (
+    REACTIONS,
+    FaultLog,
+    Monitors,
+    SafetyLimits,
+    TorqueLimiter,
+    Watchdog,
+)
 from exolift.controllers.sea import LIMIT_NAMES, MotorParams, SeaController, SeaGains, SeaParams
 from exolift.errors import ExoliftError
 from exolift.vocabulary import ABLATIONS
@@ -56,6 +64,8 @@ LOG_COLUMNS = (
     "tau_ref_nm",
     "assist_scale",
 )
+#: Safety columns of ``timeseries.parquet`` (the limited torque reference, the watchdog scale).
+SAFETY_COLUMNS = ("tau_ref_limited_nm", "watchdog_scale")
 #: The contract's controller columns (``timeseries.parquet``), in :data:`LOG_COLUMNS` order.
 CONTRACT_COLUMNS = LOG_COLUMNS[1:10]
 _LIMIT_BITS = tuple(LIMIT_NAMES.items())
@@ -109,6 +119,7 @@ class ExoController:
         motor: MotorParams | None = None,
         limits: SafetyLimits | None = None,
         log: bool = True,
+        faults: FaultInjector | None = None,
     ) -> None:
         self.params = params or LawParams()
         if rates is None:
@@ -150,6 +161,9 @@ class ExoController:
         self.estimator = TrunkEstimator(imu_dt, alpha=COMPLEMENTARY_ALPHA, tau_s=DERIVATIVE_TAU_S)
         self.watchdog = Watchdog(self.limits, self._fault_log)
         self.limiter = TorqueLimiter(self.limits, self._fault_log, 1.0 / self.rates.sea_hz)
+        self.monitors = Monitors(self.limits, sea_dt=1.0 / self.rates.sea_hz, imu_dt=imu_dt)
+        #: faults injected in closed loop (None: none; controllers/faults.py)
+        self.injector = faults if faults else None
         self._velocity_term = "velocity_term" not in abl
         self._fixed_gain = "payload_gain" in abl
         self._ideal = "sea" in abl
@@ -186,11 +200,38 @@ class ExoController:
         self._prev_flags = 0
         self._imu_bad = None
         self._rows: list[tuple] = []
+        self.monitors.reset()
+        self._active: set[str] = set()
+        self._imu_mon: set[str] = set()
+        self._imu_stamp = self._sea_stamp = self._motor_stamp = None
+        self._hold_until = -1.0
+        self._distrust = None
+        self._cut = False
+        self.motor_gain = 1.0
+        self._i_sense = 0.0
 
     @property
     def faults(self) -> list[dict]:
         """Limit hits and fallbacks, one episode each (see controllers/safety.py)."""
         return self._fault_log.faults
+
+    @property
+    def fault_log(self) -> FaultLog:
+        return self._fault_log
+
+    def _fault_start(self, t: float) -> float | None:
+        return None if self.injector is None else self.injector.started(t)
+
+    def _monitor(self, t: float, fired: set[str], scope: set[str]) -> None:
+        """Log the monitors of ``scope`` that fire (once per episode) and close the others."""
+        log = self._fault_log
+        for m in fired - self._active:
+            log.detect(t, m, REACTIONS.get(m, "ramp_down"), None, self._fault_start(t))
+        for m in fired & self._active:
+            log.active(t, "detection", f"detect:{m}")
+        for m in (self._active & scope) - fired:
+            log.clear(t, f"detect:{m}")
+        self._active = (self._active - scope) | fired
 
     @property
     def output_kind(self) -> str:
@@ -222,6 +263,8 @@ class ExoController:
             get("motor_velocity"),
             get("imu_stamp_s"),
             get("sea_stamp_s"),
+            get("motor_angle"),
+            _link(get("hip_angle_l"), get("hip_angle_r")),
         )
 
     def _imu_problem(self, t, gyro, accel, stamp):
@@ -246,18 +289,51 @@ class ExoController:
             return "stale"
         return None
 
-    def _step(self, t, gyro, accel, defl, vel, imu_stamp=None, sea_stamp=None) -> float:
+    def _step(
+        self,
+        t,
+        gyro,
+        accel,
+        defl,
+        vel,
+        imu_stamp=None,
+        sea_stamp=None,
+        q_motor=None,
+        q_link=None,
+    ) -> float:
         tick = self._tick
         self._tick = tick + 1
         imu_tick = tick % self._imu_every == 0
         sea_tick = tick % self._sea_every == 0
         if not (imu_tick or sea_tick or tick % self._mid_every == 0):
             return self.output
+        inj = self.injector
+        if inj is not None:
+            # the loop overran: no tick runs until it is done, the output is held
+            if t < self._hold_until:
+                return self.output
+            over = inj.overrun_s(t)
+            if over > 0.0 and sea_tick:
+                self._hold_until = t + over
+            self.motor_gain = inj.motor_gain(t)
+        mon = self.monitors
         if imu_tick:
+            fresh_imu = True
+            if inj is not None and gyro is not None and accel is not None:
+                gyro, fg = inj.sensor("imu_gyro", t, gyro)
+                accel, fa = inj.sensor("imu_accel", t, accel)
+                fresh_imu = fg and fa
+                if fresh_imu:
+                    self._imu_stamp = t
+                imu_stamp = self._imu_stamp if imu_stamp is None else imu_stamp
             self._imu_bad = self._imu_problem(t, gyro, accel, imu_stamp)
             if self._imu_bad is None:
                 g, a = self.imu.sample(gyro, accel)
+                if fresh_imu:
+                    self._imu_mon = mon.imu_check(g, a, q_link)
                 self.theta, self.thd, self.thdd = self.estimator.update(g, a)
+            else:
+                self._imu_mon = set()
         problems = None if self._imu_bad is None else {"imu": self._imu_bad}
         if tick % self._mid_every == 0:
             p = self.params
@@ -271,7 +347,18 @@ class ExoController:
         if not sea_tick:
             return self.output
 
-        # SEA tick: watchdog, limits, low level
+        # SEA tick: sensors, monitors, watchdog, limits, low level
+        fresh_sea = fresh_motor = True
+        if inj is not None:
+            if defl is not None:
+                defl, fresh_sea = inj.sensor("sea_encoder", t, defl)
+                if fresh_sea:
+                    self._sea_stamp = t
+                sea_stamp = self._sea_stamp if sea_stamp is None else sea_stamp
+            if q_motor is not None and vel is not None:
+                (q_motor, vel), fresh_motor = inj.sensor("motor_encoder", t, [q_motor, vel])
+                if fresh_motor:
+                    self._motor_stamp = t
         sea_bad = None
         if defl is None or vel is None:
             sea_bad = "missing"
@@ -287,9 +374,51 @@ class ExoController:
                 sea_bad = "out_of_range"
             elif sea_stamp is not None and not (t - sea_stamp <= self.limits.stale_timeout_s):
                 sea_bad = "stale"
+        fired = set(self._imu_mon)
+        if problems is not None:
+            fired.add("imu_sensor")
         if sea_bad is not None:
             problems = problems or {}
             problems["sea"] = sea_bad
+            fired.add("sea_sensor")
+        # the spring deflection: from the spring encoder, or (redundant) motor - link angle
+        d_use = None if sea_bad is not None else defl
+        if q_motor is not None and q_link is not None:
+            motor_ok = fresh_motor or (
+                self._motor_stamp is not None
+                and t - self._motor_stamp <= self.limits.stale_timeout_s
+            )
+            d_red = float(q_motor) - float(q_link)
+            d_use, enc = mon.encoder_check(
+                None if sea_bad is not None else defl,
+                d_red if math.isfinite(d_red) else None,
+                enc_ok=sea_bad is None,
+                red_ok=motor_ok and math.isfinite(d_red),
+            )
+            fired |= enc
+            if mon.distrust != self._distrust:  # measurement source switched: bumpless restart
+                self._distrust = mon.distrust
+                if d_use is not None and not self._ideal:
+                    self.sea.reset(self._k_spring * d_use)
+        if inj is not None:
+            fired |= mon.loop_check(t)
+        # torque and actuator monitors need the full sensor set (both encoders: a real device)
+        if d_use is not None and not self._ideal and q_motor is not None:
+            fired |= mon.torque_check(self._k_spring * d_use, self.tau_ref)
+            fired |= mon.actuator_check(
+                self.motor_current,
+                self._i_sense,
+                self.motor_current * self.sea.motor.ktn,
+                self.dob_estimate,
+            )
+        # monitors other than the sensors' own problems bring the watchdog down too
+        extra = fired - {"imu_sensor", "sea_sensor"}
+        if fired or self._active:
+            self._monitor(t, fired, set(REACTIONS))
+            if extra:
+                problems = problems or {}
+                problems["monitor"] = "detected"
+        self._cut = bool(fired & {"over_torque", "torque_runaway", "motor_no_current"})
         if problems is not None or self.scale < 1.0 or self.watchdog._bad:
             self.scale = self.watchdog.update(t, problems or {})
         else:
@@ -303,8 +432,11 @@ class ExoController:
             self.output = ref
         else:
             sea = self.sea
-            if sea_bad is None:
-                tau_s = self._k_spring * defl
+            if self._cut:
+                i = sea.open_loop(0.0, 0.0)
+                self.tau_spring = float("nan") if d_use is None else self._k_spring * d_use
+            elif d_use is not None:
+                tau_s = self._k_spring * d_use
                 i = sea.step(ref, tau_s, vel)
                 self.tau_spring = tau_s
             else:
@@ -318,6 +450,7 @@ class ExoController:
             self.motor_current = i
             self.dob_estimate = sea.w_hat
             self.output = i
+        self._i_sense = self.output if self.motor_gain > 0.0 else 0.0
         if self.keep_log:
             self._rows.append(
                 (
@@ -356,6 +489,13 @@ class ExoController:
             model.actuator(prefix + "ideal_hip_l").id,
             model.actuator(prefix + "ideal_hip_r").id,
         )
+        # the redundant encoders (motor angle, hip link angles), where the model has them
+        names = ("motor_angle", "hip_angle_l", "hip_angle_r")
+        self._enc = (
+            tuple(sadr(n) for n in names)
+            if all(_has(model, "sensor", prefix + n) for n in names)
+            else None
+        )
 
     def step_mujoco(self, model, data) -> float:
         """One physics step from ``data.sensordata``; writes ``data.ctrl`` of ``exo/motor`` (or
@@ -370,13 +510,21 @@ class ExoController:
             accel = sd[a : a + 3].tolist()
         else:
             gyro = accel = _ZERO3
-        out = self._step(data.time, gyro, accel, sd[dfl].item(), sd[v].item())
+        enc = self._enc
+        if enc is None:
+            qm = ql = None
+        else:
+            qm = sd[enc[0]].item()
+            ql = 0.5 * (sd[enc[1]].item() + sd[enc[2]].item())
+        out = self._step(data.time, gyro, accel, sd[dfl].item(), sd[v].item(), None, None, qm, ql)
         ctrl = data.ctrl
+        # the motor delivers motor_gain of the torque commanded (1 unless a motor fault)
+        act = out if self.motor_gain == 1.0 else out * self.motor_gain
         if self._ideal:
-            ctrl[al] = ctrl[ar] = 0.5 * out
+            ctrl[al] = ctrl[ar] = 0.5 * act
             ctrl[am] = 0.0
         else:
-            ctrl[am] = out
+            ctrl[am] = act
         return out
 
     # -- records -----------------------------------------------------------------------------
@@ -423,6 +571,15 @@ class ExoController:
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
+
+
+def _link(left, right):
+    """Mean of the two hip link angles (the SEA's output side), or None."""
+    if left is None or right is None:
+        return None
+    left = left[0] if hasattr(left, "__len__") else left
+    right = right[0] if hasattr(right, "__len__") else right
+    return 0.5 * (float(left) + float(right))
 
 
 def _has(model, kind: str, name: str) -> bool:

@@ -143,3 +143,134 @@ def parse_faults(tables: Sequence[Mapping], *, source: str = "config") -> tuple[
         value = _number(where, "value", table.get("value", 0.0), minimum=None, strict=False)
         out.append(FaultSpec(target, kind, start, duration, value))
     return tuple(out)
+
+
+#: Targets read by the controller cascade (the rest by the perception pipeline).
+CONTROLLER_TARGETS = (
+    "imu_gyro",
+    "imu_accel",
+    "sea_encoder",
+    "motor_encoder",
+    "motor",
+    "control_loop",
+)
+PERCEPTION_TARGETS = ("camera", "tof", "perception_link")
+
+
+class FaultInjector:
+    """Corrupts sensor readings, the motor and the loop timing while a fault is in force.
+
+    One injector per trial, shared by the cascade and the perception pipeline; ``rng`` draws
+    the ``noise`` kind. What each kind does to a reading ``x`` (a number or a 3-vector):
+
+    * ``dropout``: no new sample arrives; the last one is held with its old time stamp (the
+      stale check sees it age), :meth:`sensor` returns ``(x_last, False)``;
+    * ``stuck``: the value at the fault's start is repeated, as fresh samples;
+    * ``offset`` / ``bias_step``: ``x + value`` (every axis);
+    * ``spike``: ``x + value`` on the first sample of the fault only;
+    * ``sign_flip``: ``-x``; ``noise``: ``x + N(0, value^2)``.
+
+    ``motor``: ``derate`` scales the torque constant by ``value``, ``disconnect`` delivers no
+    torque (the current sense reads 0). ``control_loop`` ``overrun``: while in force the cascade
+    runs once every ``value`` s (default 0.02 s) and holds its output in between.
+    :attr:`applied` records when each fault first acted (for ``summary["faults"]``).
+    """
+
+    def __init__(self, faults: Sequence[FaultSpec] = (), rng=None) -> None:
+        import numpy as np
+
+        self.faults = tuple(faults)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.by_target: dict[str, tuple[FaultSpec, ...]] = {}
+        for f in self.faults:
+            self.by_target[f.target] = (*self.by_target.get(f.target, ()), f)
+        self.applied: dict[int, float] = {}
+        self._held: dict[str, object] = {}
+        self._last: dict[str, object] = {}
+        self._spiked: set[int] = set()
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def has(self, *targets: str) -> bool:
+        return any(t in self.by_target for t in targets)
+
+    def active(self, target: str, t: float) -> FaultSpec | None:
+        """The first fault of ``target`` in force at ``t`` (None if none)."""
+        for f in self.by_target.get(target, ()):
+            if f.active(t):
+                self.applied.setdefault(id(f), float(t))
+                return f
+        return None
+
+    def started(self, t: float, targets: Sequence[str] | None = None) -> float | None:
+        """Start time of the latest fault (of ``targets``) started at or before ``t``."""
+        starts = [
+            f.start_s
+            for f in self.faults
+            if f.start_s <= t + 1e-12 and (targets is None or f.target in targets)
+        ]
+        return max(starts) if starts else None
+
+    def sensor(self, target: str, t: float, x):
+        """``(reading, fresh)``: ``x`` as the faulty sensor delivers it at ``t``."""
+        f = self.active(target, t)
+        if f is None:
+            self._held.pop(target, None)
+            self._last[target] = x
+            return x, True
+        k, v = f.kind, f.value
+        if k == "dropout":
+            return self._last.get(target, x), False
+        vec = hasattr(x, "__len__")
+        if k == "stuck":
+            if target not in self._held:
+                self._held[target] = self._last.get(target, x)
+            y = self._held[target]
+        elif k in ("offset", "bias_step"):
+            y = [xi + v for xi in x] if vec else x + v
+        elif k == "spike":
+            if id(f) in self._spiked:
+                y = x
+            else:
+                self._spiked.add(id(f))
+                y = [xi + v for xi in x] if vec else x + v
+        elif k == "sign_flip":
+            y = [-xi for xi in x] if vec else -x
+        elif k == "noise":
+            n = self.rng.normal(0.0, abs(v), len(x) if vec else None)
+            y = [xi + float(ni) for xi, ni in zip(x, n, strict=True)] if vec else x + float(n)
+        else:
+            y = x
+        self._last[target] = y
+        return y, True
+
+    def motor_gain(self, t: float) -> float:
+        """Torque delivered per torque commanded: ``value`` (derate), 0 (disconnect) or 1."""
+        f = self.active("motor", t)
+        if f is None:
+            return 1.0
+        return 0.0 if f.kind == "disconnect" else max(0.0, f.value)
+
+    def overrun_s(self, t: float) -> float:
+        """How long a loop tick starting at ``t`` overruns (0: on time)."""
+        f = self.active("control_loop", t)
+        return 0.0 if f is None else (f.value if f.value > 0 else 0.02)
+
+    def records(self) -> list[dict]:
+        """What was injected, for ``summary["faults"]``."""
+        out = []
+        for f in self.faults:
+            out.append(
+                {
+                    "time_s": f.start_s,
+                    "kind": "injected",
+                    "cause": f"{f.target}:{f.kind}",
+                    "target": f.target,
+                    "fault": f.kind,
+                    "value": f.value,
+                    "end_time_s": f.end_s,
+                    "first_applied_s": self.applied.get(id(f)),
+                }
+            )
+        return out

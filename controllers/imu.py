@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from exolift.errors import InvalidInputError
+from exolift.validate import number
 
 #: Index of the gyro/accelerometer axis about which sagittal trunk rotation happens, and its sign.
 SAGITTAL_AXIS = 1
@@ -61,11 +62,16 @@ class ImuConfig:
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
-            values = value if isinstance(value, tuple) else (value,)
-            if not all(math.isfinite(v) for v in values):
-                raise InvalidInputError(f"ImuConfig.{name}={value!r} must be finite")
-            if not isinstance(value, tuple) and value < 0:
-                raise InvalidInputError(f"ImuConfig.{name}={value!r} must be >= 0")
+            key = f"ImuConfig.{name}"
+            if name.endswith(("_rad_s", "_m_s2")) and "std" not in name:  # fixed bias vectors
+                if not isinstance(value, tuple | list) or len(value) != 3:
+                    raise InvalidInputError(
+                        f"{key} must be 3 numbers (x, y, z), got {value!r}; pass a 3-vector"
+                    )
+                value = tuple(number(f"{key}[{i}]", v) for i, v in enumerate(value))
+            else:
+                value = number(key, value, ge=0.0)
+            object.__setattr__(self, name, value)
 
     @classmethod
     def ideal(cls) -> ImuConfig:

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from exolift.errors import ExoliftError, InvalidInputError
+from exolift.validate import check_fields, number
 from exolift.vocabulary import PAYLOAD_CLASSES
 
 #: ``k_pyl`` levels, one per payload class.
@@ -40,6 +41,22 @@ TARGET_STRONG_NM = (24.00, 1.00)
 TORQUE_RANGE_NM = (10.0, 30.0)
 MEDIUM_FRACTION_BASELINE = 0.5
 MEDIUM_FRACTION_VALIDATION = 0.73
+
+
+def _gain(**kw):
+    return lambda key, value: number(key, value, **kw)
+
+
+#: LawParams field -> check. The upper bounds sit far above any useful tuning (the motor
+#: saturates long before) and keep the law's arithmetic finite.
+_LAW_RULES = {
+    "k_theta": _gain(ge=0.0, le=1000.0, why="Nm/rad; the paper's gain is 26.3"),
+    "k_v": _gain(ge=0.0, le=1000.0, why="Nm s^2/rad^2"),
+    "alpha_e": _gain(ge=0.0, le=1000.0, why="steepness of the velocity gate"),
+    "omega_e": _gain(gt=0.0, le=100.0, why="rad/s, a divisor of the gate"),
+    "a_e": _gain(gt=0.0, le=1000.0, why="rad/s^2, a divisor of the gate"),
+    "eps": _gain(gt=0.0, le=10.0, why="rad^2/s^2, smoothing of |thd|"),
+}
 
 
 @dataclass(frozen=True)
@@ -54,14 +71,7 @@ class LawParams:
     eps: float = 0.01
 
     def __post_init__(self) -> None:
-        for name, value in asdict(self).items():
-            if not math.isfinite(value):
-                raise InvalidInputError(f"LawParams.{name}={value!r} must be finite")
-        for name in ("omega_e", "a_e", "eps"):
-            if getattr(self, name) <= 0:
-                raise InvalidInputError(f"LawParams.{name} must be positive")
-        if self.k_v < 0 or self.alpha_e < 0:
-            raise InvalidInputError("LawParams.k_v and alpha_e must be >= 0")
+        check_fields(self, _LAW_RULES)
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)

@@ -28,15 +28,26 @@ saturation does not wind it up; the integrator is frozen while the output satura
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
 
 from exolift.sim.exo import (
+    CURRENT_NOISE_A,
+    GEAR_BACKLASH_RAD,
+    GEAR_COULOMB_FRICTION_NM,
     GEAR_RATIO,
     MAX_CURRENT_A,
     MAX_MOTOR_SPEED_RAD_S,
+    MOTOR_COGGING_NM,
+    MOTOR_COGGING_PERIODS_PER_REV,
+    MOTOR_COULOMB_FRICTION_NM,
+    MOTOR_ENCODER_COUNTS,
     MOTOR_TORQUE_CONSTANT_NM_A,
+    MOTOR_VISCOUS_FRICTION_NMS_RAD,
     RATED_POWER_W,
     ROTOR_INERTIA_KG_M2,
+    SEA_ENCODER_COUNTS,
 )
 
 # limit flags of MotorModel.limit
@@ -52,38 +63,259 @@ LIMIT_NAMES = {
 }
 
 
+#: Half-width (rad/s at the output) of the linear zone of the regularised Coulomb friction: below
+#: it the friction is a stiff damper (Tc / this), so an explicit 1 kHz step does not chatter.
+FRICTION_ZERO_SPEED_RAD_S = 0.05
+
+#: MotorParams fields of the non-idealities (all zero: the ideal actuator).
+NON_IDEAL_FIELDS = (
+    "coulomb_friction_nm",
+    "viscous_friction_nms_rad",
+    "gear_coulomb_friction_nm",
+    "cogging_nm",
+    "motor_encoder_counts",
+    "sea_encoder_counts",
+    "current_noise_a",
+    "backlash_rad",
+)
+
+
 @dataclass(frozen=True)
 class MotorParams:
-    """The RMD-L-5015-class motor with the D-SEA reduction (sim/exo.py's constants)."""
+    """The RMD-L-5015-class motor with the D-SEA reduction (sim/exo.py's constants), and its
+    non-idealities: each 0 switches it off, and all are off by default (the ideal actuator,
+    :meth:`ideal`); :meth:`class_values` sets them to the class values of sim/exo.py (sources
+    there):
+
+    * ``coulomb_friction_nm``, ``viscous_friction_nms_rad``: rotor-side friction, reflected
+      to the output as ``N Tc`` and ``N^2 b``; ``gear_coulomb_friction_nm`` at the gear output;
+    * ``cogging_nm``: rotor-side cogging ``A sin(n phi)``, ``n = cogging_periods_per_rev``
+      periods per rotor revolution (``N A`` at the output);
+    * ``motor_encoder_counts`` (per rotor revolution; the speed is counts differenced per tick)
+      and ``sea_encoder_counts`` (spring deflection, per revolution): quantisation
+      ``2 pi / counts``;
+    * ``current_noise_a``: current-sensor noise (1 sigma); the drive's current loop follows
+      the noisy measurement, so the delivered current is off by the previous tick's noise;
+      seeded by ``noise_seed`` or the ``rng`` argument of :class:`MotorModel`;
+    * ``backlash_rad``: must stay 0 (not modelled; why: sim/exo.py ``GEAR_BACKLASH_RAD``).
+    """
 
     kt_nm_a: float = MOTOR_TORQUE_CONSTANT_NM_A
     gear_ratio: float = GEAR_RATIO
     max_current_a: float = MAX_CURRENT_A
     max_rotor_speed_rad_s: float = MAX_MOTOR_SPEED_RAD_S
     rated_power_w: float = RATED_POWER_W
+    # off by default (see docs/controllers.md, "Actuator non-idealities"): class_values() on
+    coulomb_friction_nm: float = 0.0
+    viscous_friction_nms_rad: float = 0.0
+    gear_coulomb_friction_nm: float = 0.0
+    cogging_nm: float = 0.0
+    cogging_periods_per_rev: int = MOTOR_COGGING_PERIODS_PER_REV
+    motor_encoder_counts: int = 0
+    sea_encoder_counts: int = 0
+    current_noise_a: float = 0.0
+    noise_seed: int = 0
+    backlash_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        from exolift.errors import ExoliftError
+
+        for name in NON_IDEAL_FIELDS:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ExoliftError(f"MotorParams.{name}={v!r} must be finite and >= 0 (0: off)")
+        if self.backlash_rad != 0.0:
+            raise ExoliftError(
+                "MotorParams.backlash_rad is not modelled (the plant has no rotor degree of "
+                "freedom apart from the gear output); leave it 0"
+            )
+        if self.cogging_nm and self.cogging_periods_per_rev < 1:
+            raise ExoliftError("MotorParams.cogging_periods_per_rev must be >= 1 with cogging")
+
+    @classmethod
+    def class_values(cls, **kw) -> MotorParams:
+        """All non-idealities at the class values of sim/exo.py (sources there)."""
+        return cls(
+            **{
+                "coulomb_friction_nm": MOTOR_COULOMB_FRICTION_NM,
+                "viscous_friction_nms_rad": MOTOR_VISCOUS_FRICTION_NMS_RAD,
+                "gear_coulomb_friction_nm": GEAR_COULOMB_FRICTION_NM,
+                "cogging_nm": MOTOR_COGGING_NM,
+                "cogging_periods_per_rev": MOTOR_COGGING_PERIODS_PER_REV,
+                "motor_encoder_counts": MOTOR_ENCODER_COUNTS,
+                "sea_encoder_counts": SEA_ENCODER_COUNTS,
+                "current_noise_a": CURRENT_NOISE_A,
+                "backlash_rad": GEAR_BACKLASH_RAD,
+                **kw,
+            }
+        )
+
+    @classmethod
+    def ideal(cls, **kw) -> MotorParams:
+        """The actuator without friction, cogging, quantisation or noise (limits kept)."""
+        return cls(**{**{k: 0 for k in NON_IDEAL_FIELDS}, **kw})
+
+    def without(self, *names: str) -> MotorParams:
+        """A copy with the named non-idealities switched off."""
+        return replace(self, **{n: 0 for n in names})
+
+    @property
+    def is_ideal(self) -> bool:
+        return not any(getattr(self, k) for k in NON_IDEAL_FIELDS)
 
     @property
     def torque_per_amp(self) -> float:
         """Output torque per ampere, Kt * N (Nm/A): the actuator's gear."""
         return self.kt_nm_a * self.gear_ratio
 
+    @property
+    def coulomb_out_nm(self) -> float:
+        """Coulomb friction at the gear output: rotor's reflected (N Tc) plus the gear's (Nm)."""
+        return self.gear_ratio * self.coulomb_friction_nm + self.gear_coulomb_friction_nm
+
+    @property
+    def viscous_out_nms_rad(self) -> float:
+        """Viscous friction at the gear output, N^2 b (Nm s/rad)."""
+        return self.gear_ratio**2 * self.viscous_friction_nms_rad
+
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
 
 
+def quantise(x: float, step: float) -> float:
+    """``x`` rounded to the nearest multiple of ``step`` (half up); ``step`` 0: ``x``."""
+    if step <= 0.0:
+        return x
+    return step * math.floor(x / step + 0.5)
+
+
 class MotorModel:
-    """Current limits of the motor: +-max current, the power envelope
-    ``|tau_out * omega_out| <= P`` (i.e. ``|i| <= P / (Kt N |omega_out|)``, motoring and
-    braking alike), and no current that accelerates the rotor beyond its speed limit."""
+    """The actuator: current limits of the motor, and its non-idealities.
 
-    __slots__ = ("p", "ktn", "imax", "wmax_out", "pmax")
+    Limits (:meth:`limit`): +-max current, the power envelope ``|tau_out * omega_out| <= P``
+    (i.e. ``|i| <= P / (Kt N |omega_out|)``, motoring and braking alike), and no current that
+    accelerates the rotor beyond its speed limit.
 
-    def __init__(self, params: MotorParams | None = None) -> None:
-        self.p = params or MotorParams()
-        self.ktn = self.p.torque_per_amp
-        self.imax = self.p.max_current_a
-        self.wmax_out = self.p.max_rotor_speed_rad_s / self.p.gear_ratio
-        self.pmax = self.p.rated_power_w
+    Non-idealities (:class:`MotorParams`), all at the gear output: friction
+    (:meth:`friction_torque`), cogging (:meth:`cogging_torque`), encoder quantisation
+    (:meth:`sense_spring_torque`, :meth:`sense_speed`) and current noise (:meth:`apply`, which
+    turns the commanded current into the torque-equivalent current the plant's ``motor``
+    actuator, gear ``Kt N``, takes). ``rng``: seed or generator of the noise (default
+    ``params.noise_seed``); :meth:`reset` restarts it, so runs from a reset repeat exactly.
+    """
+
+    __slots__ = (
+        "p",
+        "ktn",
+        "imax",
+        "wmax_out",
+        "pmax",
+        "ideal",
+        "tc_out",
+        "b_out",
+        "cog_out",
+        "cog_n_out",
+        "motor_step_out",
+        "defl_step",
+        "_rng_arg",
+        "rng",
+        "angle_out",
+        "_counts_prev",
+        "_noise_prev",
+        "_omega_prev",
+    )
+
+    def __init__(
+        self, params: MotorParams | None = None, rng: int | np.random.Generator | None = None
+    ) -> None:
+        self.p = p = params or MotorParams()
+        self.ktn = p.torque_per_amp
+        self.imax = p.max_current_a
+        self.wmax_out = p.max_rotor_speed_rad_s / p.gear_ratio
+        self.pmax = p.rated_power_w
+        self.ideal = p.is_ideal
+        self.tc_out = p.coulomb_out_nm
+        self.b_out = p.viscous_out_nms_rad
+        self.cog_out = p.gear_ratio * p.cogging_nm  # amplitude at the output (Nm)
+        self.cog_n_out = p.gear_ratio * p.cogging_periods_per_rev  # periods per output rad*2pi
+        # quantisation steps: the motor encoder's at the output, the spring encoder's
+        self.motor_step_out = (
+            2 * math.pi / (p.motor_encoder_counts * p.gear_ratio) if p.motor_encoder_counts else 0.0
+        )
+        self.defl_step = 2 * math.pi / p.sea_encoder_counts if p.sea_encoder_counts else 0.0
+        self._rng_arg = rng
+        self.reset()
+
+    def reset(self) -> None:
+        """Rotor angle 0, encoder at rest, noise stream restarted."""
+        rng = self._rng_arg
+        if isinstance(rng, np.random.Generator):
+            self.rng = rng
+        else:
+            self.rng = np.random.default_rng(self.p.noise_seed if rng is None else rng)
+        self.angle_out = 0.0
+        self._counts_prev = 0.0
+        self._noise_prev = 0.0
+        self._omega_prev = 0.0
+
+    # -- the non-idealities, each a pure function of its inputs ------------------------------
+    def friction_torque(self, omega_out: float) -> float:
+        """Friction torque at the gear output (Nm) for output speed ``omega_out`` (rad/s):
+        ``-(Tc_out sgn(omega) + b_out omega)``, ``Tc_out = N Tc + Tc_gear``,
+        ``b_out = N^2 b``; ``sgn`` is linear within +-FRICTION_ZERO_SPEED_RAD_S."""
+        x = omega_out / FRICTION_ZERO_SPEED_RAD_S
+        sgn = 1.0 if x >= 1.0 else (-1.0 if x <= -1.0 else x)
+        return -(self.tc_out * sgn + self.b_out * omega_out)
+
+    def cogging_torque(self, angle_out: float, delta_out: float = 0.0) -> float:
+        """Cogging torque at the output (Nm), ``N A sin(n N angle_out)`` (``n`` periods per
+        rotor revolution); with ``delta_out`` (the angle travelled in the tick) its mean over
+        ``[angle, angle + delta]``: the impulse of a ripple faster than the loop is kept, not
+        aliased."""
+        if not self.cog_out:
+            return 0.0
+        n = self.cog_n_out
+        x = n * delta_out
+        if abs(x) < 1e-6:
+            return self.cog_out * math.sin(n * (angle_out + 0.5 * delta_out))
+        a = n * angle_out
+        return self.cog_out * (math.cos(a) - math.cos(a + x)) / x
+
+    def sense_spring_torque(self, tau_s: float, stiffness: float) -> float:
+        """The spring torque as the quantised deflection encoder reports it."""
+        if not self.defl_step or not math.isfinite(tau_s):
+            return tau_s
+        return stiffness * quantise(tau_s / stiffness, self.defl_step)
+
+    def advance(self, omega_out: float, dt: float, angle_out: float | None = None) -> float:
+        """Move the rotor (angle ``angle_out`` when known, else integrate ``omega_out``); returns
+        the output speed the motor encoder reports (counts differenced over ``dt``)."""
+        if angle_out is None:  # the speed held over the last tick
+            angle_out = self.angle_out + self._omega_prev * dt
+        self.angle_out = angle_out
+        self._omega_prev = omega_out if math.isfinite(omega_out) else 0.0
+        if not self.motor_step_out:
+            return omega_out
+        c = math.floor(angle_out / self.motor_step_out + 0.5)
+        w = (c - self._counts_prev) * self.motor_step_out / dt
+        self._counts_prev = c
+        return w if math.isfinite(omega_out) else omega_out
+
+    def apply(self, i_cmd: float, omega_out: float, delta_out: float = 0.0) -> float:
+        """The torque-equivalent current the plant's actuator takes for commanded current
+        ``i_cmd``: the delivered current (off by the previous tick's sensor noise) plus
+        (friction + cogging over ``[angle, angle + delta_out]``) / (Kt N), within +-max
+        current."""
+        if self.ideal:
+            return i_cmd
+        i = i_cmd - self._noise_prev
+        if self.p.current_noise_a:
+            self._noise_prev = float(self.rng.normal(0.0, self.p.current_noise_a))
+        tau = self.cogging_torque(self.angle_out, delta_out)
+        if math.isfinite(omega_out):
+            tau += self.friction_torque(omega_out)
+        i += tau / self.ktn
+        return min(max(i, -self.imax), self.imax)
 
     def limit(self, i_cmd: float, omega_out: float) -> tuple[float, int]:
         """(allowed current A, flags of the limits that cut it) for a commanded current and the
@@ -189,11 +421,12 @@ class SeaController:
         gains: SeaGains | None = None,
         motor: MotorParams | None = None,
         dob: bool = True,
+        rng: int | np.random.Generator | None = None,
     ) -> None:
         self.dt = float(dt_s)
         self.sea = sea or SeaParams()
         self.gains = gains or SeaGains()
-        self.motor = MotorModel(motor)
+        self.motor = MotorModel(motor, rng)
         self.dob = bool(dob)
         g, s = self.gains, self.sea
         wd = 2 * math.pi * g.d_cutoff_hz
@@ -208,7 +441,12 @@ class SeaController:
         self._q_u = Biquad(*bilinear_biquad((0.0, 0.0, wq * wq), qden, self.dt))
         self.reset()
 
-    def reset(self, tau_s0: float = 0.0) -> None:
+    def reset(self, tau_s0: float = 0.0, *, actuator: bool = True) -> None:
+        """Loop states at rest at spring torque ``tau_s0``; ``actuator``: the motor model too
+        (rotor angle, encoder, noise stream restarted)."""
+        if actuator:
+            self.motor.reset()
+        self.applied = 0.0
         self._d_filter.reset((self.gains.d_setpoint_weight - 1.0) * tau_s0)
         self._q_pinv.reset(tau_s0)
         self._q_u.reset(tau_s0)
@@ -218,11 +456,24 @@ class SeaController:
         self.current = 0.0
         self.flags = 0
 
-    def step(self, tau_ref: float, tau_s: float, omega_out: float) -> float:
-        """One loop tick: reference and measured spring torque (Nm), output speed (rad/s) ->
-        motor current (A). ``self.w_hat`` is the DOB estimate (Nm), ``self.flags`` the motor
-        limits hit."""
+    def step(
+        self, tau_ref: float, tau_s: float, omega_out: float, angle_out: float | None = None
+    ) -> float:
+        """One loop tick: reference and true spring torque (Nm), output speed (rad/s) and,
+        when known, output angle (rad; else integrated from the speed) -> the current for the
+        plant's ``motor`` actuator (A).
+
+        The loop sees the spring torque and speed through the encoders' quantisation; the
+        return is the commanded current (``self.current``, after the limits) as the actuator
+        delivers it: with current noise, friction and cogging as torque-equivalent current
+        (``self.applied``; equal to ``self.current`` with :meth:`MotorParams.ideal`).
+        ``self.w_hat`` is the DOB estimate (Nm), ``self.flags`` the motor limits hit."""
         g = self.gains
+        motor = self.motor
+        omega_true = omega_out
+        if not motor.ideal:
+            tau_s = motor.sense_spring_torque(tau_s, self.sea.stiffness_nm_rad)
+            omega_out = motor.advance(omega_out, self.dt, angle_out)
         e = tau_ref - tau_s
         de = self._d_filter(g.d_setpoint_weight * tau_ref - tau_s)
         u = g.feedforward * tau_ref + g.kp * e + g.ki * self.integral + g.kd * de
@@ -230,25 +481,29 @@ class SeaController:
             w = self._q_pinv(tau_s) - self._q_u(self.u_prev)
             self.w_hat = w
             u -= w
-        ktn = self.motor.ktn
-        i, flags = self.motor.limit(u / ktn, omega_out)
+        ktn = motor.ktn
+        i, flags = motor.limit(u / ktn, omega_out)
         if flags & NON_FINITE:  # a state blew up (non-finite input): start the loop afresh
-            self.reset(tau_s if math.isfinite(tau_s) else 0.0)
+            self.reset(tau_s if math.isfinite(tau_s) else 0.0, actuator=False)
             self.current, self.flags = 0.0, flags
             return 0.0
         if not flags or e * u < 0.0:  # conditional integration (anti-windup)
             self.integral += e * self.dt
         self.u_prev = i * ktn
         self.current, self.flags = i, flags
-        return i
+        self.applied = a = motor.apply(i, omega_true, omega_true * self.dt)
+        return a
 
     def open_loop(self, tau_ref: float, omega_out: float) -> float:
         """Feed-forward current only (used when the spring torque cannot be trusted); resets
-        the loop's states."""
-        self.reset()
-        i, flags = self.motor.limit(tau_ref / self.motor.ktn, omega_out)
+        the loop's states (the actuator's non-idealities still act)."""
+        self.reset(actuator=False)
+        motor = self.motor
+        omega_meas = omega_out if motor.ideal else motor.advance(omega_out, self.dt)
+        i, flags = motor.limit(tau_ref / motor.ktn, omega_meas)
         self.current, self.flags = i, flags
-        return i
+        self.applied = a = motor.apply(i, omega_out, omega_out * self.dt)
+        return a
 
     def parameters(self) -> dict:
         return {

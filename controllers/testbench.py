@@ -88,12 +88,15 @@ class SeaRig:
         self.s_vel = model.sensor_adr[model.sensor("motor_velocity").id]
         self.k = float(np.ravel(model.tendon_stiffness)[model.tendon("sea").id])
         self.motor_dof = model.joint("motor").dofadr[0]
+        self.motor_qpos = model.joint("motor").qposadr[0]
+        self._q0 = 0.0
 
     def reset(self, hip0: float = 0.0) -> None:
         mujoco.mj_resetData(self.model, self.data)
         for name in ("hip_l", "hip_r"):
             self.data.qpos[self.model.joint(name).qposadr[0]] = hip0
         self.data.qpos[self.model.joint("motor").qposadr[0]] = hip0
+        self._q0 = hip0
         self.data.ctrl[self.a_hips] = hip0
         mujoco.mj_forward(self.model, self.data)
 
@@ -112,7 +115,8 @@ class SeaRig:
                 d.qfrc_applied[self.motor_dof] = disturbance(t)
             tau_s = self.k * sd[self.s_defl]
             r = reference(t)
-            i = controller.step(r, tau_s, sd[self.s_vel])
+            # the true gear-output angle (from the rest pose) for the actuator's cogging
+            i = controller.step(r, tau_s, sd[self.s_vel], d.qpos[self.motor_qpos] - self._q0)
             d.ctrl[self.a_motor] = i
             out[k] = (t, r, tau_s, i, controller.w_hat)
             mujoco.mj_step(m, d)

@@ -33,8 +33,14 @@ def run_demo(
     video_size: tuple[int, int] = (640, 480),
     video_fps: float = 30.0,
     resume: bool = False,
+    overwrite: bool = False,
 ) -> dict:
-    """Run the demo into ``out``; returns what was made and how long it took."""
+    """Run the demo into ``out``; returns what was made and how long it took.
+
+    ``out`` is new, or a demo exolift wrote (finished with ``resume``, started again with
+    ``overwrite``); anything else, and a bad video setting, is refused before any work.
+    """
+    import math
     import os
 
     from exolift.experiments.campaign.backends import make_backend
@@ -46,9 +52,28 @@ def run_demo(
     design = CampaignDesign(
         protocol="validation", subjects=subjects, rounds=rounds, perception=perception
     )
+    if video:  # what write_video would refuse after the campaign, refused now
+        from exolift.experiments.media.video import VideoError, _check_size
+
+        _check_size(video_size)
+        if not (isinstance(video_fps, int | float) and math.isfinite(video_fps)):
+            raise VideoError(f"video fps must lie in [1, 240], got {video_fps!r}")
+        if not 1 <= video_fps <= 240:
+            raise VideoError(f"video fps must lie in [1, 240], got {video_fps!r}")
+    from exolift.experiments.campaign.state import check_campaign_out
+
+    video_bytes = 200_000_000 if video else 0
+    check_campaign_out(
+        out,
+        resume=resume,
+        overwrite=overwrite,
+        size_bytes=len(plan(design)) * 5_000_000 + video_bytes,
+    )
     workers = workers or max(1, min(os.cpu_count() or 1, 2))
     with make_backend("local", workers) as backend:
-        outcome = run_campaign(out, design, backend, resume=resume, analyse=True)
+        outcome = run_campaign(
+            out, design, backend, resume=resume, overwrite=overwrite, analyse=True
+        )
     campaign_s = time.perf_counter() - t0
     made = {"campaign": str(out), "report": str(out / "report.md")}
     video_s = None

@@ -9,7 +9,7 @@ from pathlib import Path
 import imageio.v3 as iio
 import mujoco
 
-from exolift.io import atomic_dir
+from exolift.io import HIDDEN, atomic_dir, check_output
 from exolift.provenance import provenance
 from exolift.sim.anthropometry import Subject
 from exolift.sim.human import SIDES
@@ -28,6 +28,9 @@ BODY_SEGMENTS = {
         for s in SIDES
     },
 }
+
+#: A rough upper bound of what ``exolift model`` writes (for the free-space check).
+MODEL_BYTES = 20_000_000
 
 SEGMENT_COLUMNS = [
     "segment",
@@ -74,15 +77,22 @@ def write_model(
     boxes: bool = True,
     width: int = 640,
     height: int = 480,
+    overwrite: bool = False,
 ) -> list[Path]:
-    """Write ``model.xml``, ``segments.csv`` and PNGs of ``subject``'s scene to ``out``."""
+    """Write ``model.xml``, ``segments.csv`` and PNGs of ``subject``'s scene to ``out``.
+
+    ``out`` must be new, or a folder exolift wrote and ``overwrite``; anything else is refused
+    before the model is built (:func:`exolift.io.check_output`).
+    """
+    out = Path(out)
+    check_output(out, overwrite=overwrite, size_bytes=MODEL_BYTES)
     config = SceneConfig(exo=exo, boxes=None if boxes else ())
     model, spec = build_model(subject, config)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     cameras = ["tracking", "side"] + (["exo/hip_rgb"] if exo else [])
     images = render_cameras(model, data, cameras, width=width, height=height)
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, overwrite=overwrite, kind="model") as tmp:
         xml_path = tmp / "model.xml"
         xml_path.write_text(spec.to_xml())
         mujoco.MjModel.from_xml_path(str(xml_path))  # what we write must load on its own
@@ -93,4 +103,4 @@ def write_model(
         for cam, img in images.items():
             iio.imwrite(tmp / f"{cam.replace('/', '_')}.png", img)
         (tmp / "provenance.json").write_text(json.dumps(provenance(), indent=2))
-    return sorted(out.iterdir())
+    return sorted(p for p in out.iterdir() if p.name not in HIDDEN)

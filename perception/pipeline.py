@@ -55,8 +55,19 @@ class PerceptionError(ExoliftError):
     """Bad pipeline settings, missing weights, or a call outside the ``with`` block."""
 
 
+#: Frame health: a camera / ToF that delivered no frame for this long is stale; a link whose
+#: last message is this old is lost; a ToF depth jump beyond this per frame is noise.
+STALE_FRAMES_S = 0.25
+LINK_TIMEOUT_S = 0.25
+TOF_JUMP_M = 0.5
+
+
 class _Perception:
     """Rate, latency, jitter, dropouts, latching and the decision log (shared by all modes)."""
+
+    #: faults injected (controllers.faults.FaultInjector) on ``camera``, ``tof`` and
+    #: ``perception_link``; None (the default) leaves the pipeline exactly as without faults
+    injector = None
 
     def __init__(
         self,
@@ -148,6 +159,7 @@ class _Perception:
             self._armed = False
         if self._t0 is None:
             self._t0 = float(t_s)
+            self._init_health(t_s)
         if self._pending is not None and t_s + _EPS_T >= self._pending["decided_at_s"]:
             self._class = int(self._pending["predicted_class"])
             self.decisions.append(self._pending)
@@ -156,14 +168,78 @@ class _Perception:
         if t_s + _EPS_T >= next_frame:
             # the frame slots that passed since the last tick: take one frame now
             self._k = int(math.floor((t_s - self._t0) * self.rate_hz + _EPS_T)) + 1
-            if not self._latched:
+            ok = True if self.injector is None else self._frame_health(t_s, data)
+            if ok and not self._latched:
                 self._frame(t_s, data, target_box)
         # a zero-latency decision arrives on the tick it was taken
         if self._pending is not None and t_s + _EPS_T >= self._pending["decided_at_s"]:
             self._class = int(self._pending["predicted_class"])
             self.decisions.append(self._pending)
             self._pending = None
+        if self.injector is not None:
+            return self._link(t_s)
         return self._class
+
+    # -- faults and their monitors (only with an injector) ----------------------------------
+    def _init_health(self, t_s: float) -> None:
+        self.camera_stamp_s = self.tof_stamp_s = self.link_stamp_s = float(t_s)
+        self.problems: set[str] = set()
+        self._tof_prev: tuple | None = None
+        self._sent: list[tuple[float, int]] = []
+        self._delivered = -1
+
+    def _frame_health(self, t_s: float, data) -> bool:
+        """Check the camera and ToF frames of this slot; False: the frame is unusable."""
+        inj = self.injector
+        cam = inj.active("camera", t_s)
+        tof = inj.active("tof", t_s)
+        probs = set()
+        if cam is None or cam.kind != "dropout":
+            self.camera_stamp_s = t_s
+        if cam is not None and cam.kind == "blackout":
+            probs.add("camera_blank")  # a frame with no contrast at all
+        if tof is None or tof.kind != "dropout":
+            self.tof_stamp_s = t_s
+        if tof is not None and tof.kind == "blackout":
+            probs.add("tof_invalid")  # every pixel without a return
+        if self.boxes:
+            depths = {b: self._camera_depth(data, b) for b in self.boxes}
+            near = min(depths, key=depths.get)
+            d = depths[near]
+            if tof is not None and tof.kind == "noise":
+                d += float(inj.rng.normal(0.0, abs(tof.value)))
+            prev, self._tof_prev = self._tof_prev, (near, d)
+            if prev is not None and prev[0] == near and abs(d - prev[1]) > TOF_JUMP_M:
+                probs.add("tof_noise")
+        if t_s - self.camera_stamp_s > STALE_FRAMES_S:
+            probs.add("camera_stale")
+        if t_s - self.tof_stamp_s > STALE_FRAMES_S:
+            probs.add("tof_stale")
+        self.problems = probs
+        return not probs and (cam is None and tof is None)
+
+    def _link(self, t_s: float) -> int:
+        """The class as the controller receives it over the (possibly faulty) link."""
+        f = self.injector.active("perception_link", t_s)
+        self._sent.append((t_s, self._class))
+        if f is None:
+            self._sent = self._sent[-1:]
+            self.link_stamp_s, self._delivered = t_s, self._class
+        elif f.kind == "latency_spike":
+            late = t_s - (f.value if f.value > 0 else 0.5)
+            arrived = [m for m in self._sent if m[0] <= late + _EPS_T]
+            if arrived:
+                self.link_stamp_s, self._delivered = arrived[-1]
+        return self._delivered
+
+    def health(self, t_s: float) -> set[str]:
+        """The perception monitors that fire at ``t_s`` (empty without an injector)."""
+        if self.injector is None or self._t0 is None:
+            return set()
+        out = set(self.problems)
+        if t_s - self.link_stamp_s > LINK_TIMEOUT_S:
+            out.add("perception_link_loss")
+        return out
 
     def _frame(self, t_s: float, data: mujoco.MjData, target_box: str | None) -> None:
         if self.dropout_prob and self.rng.random() < self.dropout_prob:

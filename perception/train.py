@@ -17,6 +17,7 @@ import hashlib
 import json
 import logging
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -356,14 +357,44 @@ def _cached_features(backbone, arrays: dict, cache: Path | None, progress=None) 
         for k, v in arrays.items()
     }
     if cache is not None and Path(cache).is_file():
-        stored = torch.load(cache, weights_only=False)
-        if stored.get("key") == key:
+        stored = _read_feature_cache(Path(cache), key)
+        if stored is not None:
             log.info("features from %s", cache)
-            return stored["feats"]
+            return stored
     feats = {k: _features(backbone, v, progress=progress) for k, v in arrays.items()}
     if cache is not None:
-        torch.save({"key": key, "feats": feats}, cache)
+        _write_feature_cache(Path(cache), key, feats)
     return feats
+
+
+def _write_feature_cache(cache: Path, key: dict, feats: dict[str, torch.Tensor]) -> None:
+    """Arrays only (``numpy.savez``; the key as a JSON string): loading it runs no code.
+
+    Written through a file handle so that numpy keeps the name as given (no ``.npz`` added).
+    """
+    arrays = {f"feat_{k}": v.numpy() for k, v in feats.items()}
+    with open(cache, "wb") as f:
+        np.savez(f, key=np.array(json.dumps(key, sort_keys=True)), **arrays)
+
+
+def _read_feature_cache(cache: Path, key: dict) -> dict[str, torch.Tensor] | None:
+    """The cached features if ``cache`` is a feature cache for ``key``, else None.
+
+    ``allow_pickle=False``: a crafted file cannot run code; an unreadable or old-format
+    (pickled) cache is ignored and rewritten.
+    """
+    try:
+        with np.load(cache, allow_pickle=False) as z:
+            if str(z["key"][()]) != json.dumps(key, sort_keys=True):
+                return None
+            return {
+                name[len("feat_") :]: torch.from_numpy(np.array(z[name]))
+                for name in z.files
+                if name.startswith("feat_")
+            }
+    except (ValueError, KeyError, OSError, zipfile.BadZipFile) as exc:
+        log.warning("ignoring feature cache %s (%s); recomputing", cache, exc)
+        return None
 
 
 def train_classifiers(

@@ -182,3 +182,11 @@ class Subject:
     def segments(self) -> dict[str, SegmentParameters]:
         """All scaled segments by de Leva name."""
         return {name: self.segment(name) for name in deleva_table()}
+
+
+#: The paper's cohort (24 healthy young men): stature and mass, mean and SD.
+COHORT_HEIGHT_M = (1.760, 0.053)
+COHORT_MASS_KG = (72.0, 8.2)
+#: The cohort's mean subject: the default subject of ``exolift trial`` and of a trial spec
+#: built from Python, so that "the same trial" is the same either way.
+MEAN_SUBJECT = Subject(height_m=COHORT_HEIGHT_M[0], mass_kg=COHORT_MASS_KG[0], id="mean")

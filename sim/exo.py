@@ -32,6 +32,43 @@ RATED_POWER_W = 120.0
 MAX_MOTOR_SPEED_RAD_S = 220.0  # ~2100 rpm at the rotor
 NOMINAL_ASSIST_TORQUE_NM = 30.0
 
+#: Actuator non-idealities (controllers/sea.py: MotorParams; docs/controllers.md). No datasheet of
+#: the exact parts could be consulted offline: these are CLASS VALUES for a 120 W brushless motor
+#: with a 2-stage planetary gearhead and magnetic/incremental encoders, each with its source.
+#: Rotor-side Coulomb friction (Nm). maxon's "Key information" (catalogue, "The motor as an energy
+#: converter") treats an EC motor's friction and iron losses as a friction torque
+#: M_R = k_M * I_0 (no-load current). maxon EC 45 flat 30 W, 24 V (part 200142): I_0 = 73 mA,
+#: 4380 rpm -> k_M = 52 mNm/A -> M_R = 3.8 mNm; a 120 W motor of the same flat iron-core class has
+#: ~3x the torque: class value 15 mNm of no-load loss, 2/3 of it Coulomb (10 mNm) ...
+MOTOR_COULOMB_FRICTION_NM = 0.010
+#: ... and 1/3 viscous at the 220 rad/s rotor speed limit: 5 mNm / 220 rad/s (Nm s/rad, rotor).
+MOTOR_VISCOUS_FRICTION_NMS_RAD = 2.3e-5
+#: Gearhead Coulomb friction at its output (Nm): class value for a 42 mm 2-stage planetary
+#: gearhead (maxon GP 42 C class, max. efficiency 81 % for 2 stages in the catalogue); ~1 % of the
+#: 30 Nm nominal output torque as no-load running torque (not a datasheet figure).
+GEAR_COULOMB_FRICTION_NM = 0.25
+#: Cogging torque amplitude at the rotor (Nm): class value, ~1 % of a ~0.4 Nm continuous torque
+#: (slotted iron-core BLDC motors list 0.5-2 % of rated torque; skewed or slotless ones less).
+MOTOR_COGGING_NM = 0.004
+#: Cogging periods per rotor revolution: LCM(12 slots, 14 poles) = 84, the common 12N14P layout
+#: of 50 mm outrunner (gimbal-class) motors like the RMD-L-5015 (layout assumed, not confirmed).
+MOTOR_COGGING_PERIODS_PER_REV = 84
+#: Motor encoder counts per rotor revolution: incremental 1024 CPT x 4 (quadrature) = 4096, the
+#: class of maxon's ENX 16 EASY / MR encoders (1024 CPT variants).
+MOTOR_ENCODER_COUNTS = 4096
+#: Spring-deflection encoder counts per revolution: 14-bit on-axis magnetic encoder (ams
+#: AS5047P-class, 16384 counts/rev): 0.38 mrad, i.e. 0.115 Nm at 300 Nm/rad.
+SEA_ENCODER_COUNTS = 16384
+#: Current-sensor noise (A, 1 sigma, white at the 1 kHz loop): class value, ~2 LSB of a 12-bit
+#: ADC over a +-20 A shunt/Hall channel (9.8 mA LSB) of a servo drive of this class.
+CURRENT_NOISE_A = 0.02
+#: Gear backlash (rad at the output): not modelled (0). A planetary gearhead of this class lists
+#: ~1 deg no-load backlash, but it acts between the rotor and the spring, which needs a rotor
+#: degree of freedom separate from the gear output that this plant (one ``motor`` joint, the
+#: rotor reflected as armature) does not have; in lifting the spring torque keeps one sign, so
+#: the backlash is crossed only near zero assistance.
+GEAR_BACKLASH_RAD = 0.0
+
 
 @dataclass(frozen=True)
 class ExoConfig:

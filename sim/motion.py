@@ -31,9 +31,10 @@ import mujoco
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from exolift.errors import ExoliftError
+from exolift.errors import ExoliftError, InvalidInputError
 from exolift.sim.anthropometry import Subject
 from exolift.sim.human import JOINT_RANGES_DEG, base_joint, human_mjcf, joint_names
+from exolift.validate import check_fields, choice, number
 
 SAMPLE_HZ = 200.0
 STYLES = ("stoop", "squat", "mixed")
@@ -57,6 +58,29 @@ ELBOW_FLEXION_DEG = 12.0
 
 class MotionError(ExoliftError):
     """A motion that cannot be built (box out of reach, bad timing)."""
+
+
+class MotionParamError(MotionError, InvalidInputError):
+    """A :class:`MotionParams` field of the wrong type or out of its range."""
+
+
+def _num(**kw):
+    return lambda key, value: number(key, value, error=MotionParamError, **kw)
+
+
+#: MotionParams field -> check (type, finiteness, range; the reason for each upper bound).
+_MOTION_RULES = {
+    "style": lambda k, v: choice(k, v, STYLES, what="lifting style", error=MotionParamError),
+    "bpm": _num(ge=10.0, le=80.0, why="metronome rate, beats per minute"),
+    "cycles": _num(integer=True, ge=1, le=200, why="200 cycles already take 20 min at 20 bpm"),
+    "duration_s": _num(gt=0.0, le=3600.0, why="at most an hour of simulated time"),
+    "lead_in_s": _num(ge=0.0, le=600.0, why="quiet standing, s; at most 10 min"),
+    "motion_fraction": _num(ge=0.3, le=1.0, why="fraction of a beat spent moving"),
+    "walk_speed_m_s": _num(ge=0.2, le=2.0, why="m/s, a walking speed"),
+    "step_length_m": _num(ge=0.2, le=0.6, why="step length per metre of stature"),
+    "rounds": _num(integer=True, ge=1, le=100, why="rounds of the validation protocol"),
+    "variation": _num(ge=0.0, le=5.0, why="relative size of the per-subject variation"),
+}
 
 
 @dataclass(frozen=True)
@@ -89,24 +113,12 @@ class MotionParams:
     variation: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.style not in STYLES:
-            raise MotionError(
-                f"unknown lifting style {self.style!r}; use one of {', '.join(STYLES)}"
+        check_fields(self, _MOTION_RULES)
+        if self.lead_in_s >= self.duration_s:
+            raise MotionParamError(
+                f"lead_in_s = {self.lead_in_s:g} s must be shorter than duration_s = "
+                f"{self.duration_s:g} s; shorten the lead-in or lengthen the acquisition"
             )
-        if not (10.0 <= self.bpm <= 80.0):
-            raise MotionError(
-                f"bpm={self.bpm} is outside 10-80; pass a metronome rate in that range"
-            )
-        if self.cycles < 1:
-            raise MotionError("cycles must be at least 1")
-        if not (0.3 <= self.motion_fraction <= 1.0):
-            raise MotionError("motion_fraction must be in [0.3, 1]")
-        if not (0.2 <= self.walk_speed_m_s <= 2.0):
-            raise MotionError("walk_speed_m_s must be in [0.2, 2.0] m/s")
-        if self.rounds < 1:
-            raise MotionError("rounds must be at least 1")
-        if self.variation < 0:
-            raise MotionError("variation must be >= 0")
 
     @property
     def beat_s(self) -> float:

@@ -186,7 +186,7 @@ def test_schema_accepts_its_own_table_and_catches_each_kind_of_drift():
         schema.check_timeseries({**ts, "k_pyl": np.zeros(3)})
     # every declared name carries its unit
     units = ("_s", "_rad", "_rad_s", "_rad_s2", "_nm", "_n", "_a", "_kg")
-    unitless = {"k_pyl", "payload_class_est", "lift_phase"}
+    unitless = {"k_pyl", "payload_class_est", "lift_phase", "watchdog_scale"}
     assert all(c.endswith(units) or c in unitless for c in schema.TIMESERIES)
 
 

@@ -75,3 +75,29 @@ def test_rrd_has_the_expected_entities(rrd):
     assert info["pose_samples"] == 400  # 8 s at 50 Hz
     for name in ("EncodedImage", "EncodedDepthImage", "Scalars", "Transform3D", "Boxes2D"):
         assert name in out
+
+
+def test_rrd_carries_a_blueprint_of_the_views(rrd):
+    """The viewer opens on a layout (scene, hip camera, torque, back vs leg EMG, phase), not
+    on ~100 ungrouped series: the recording holds a blueprint whose views name those."""
+    from exolift.experiments.media.rerun_log import BACK_PREFIXES, blueprint
+
+    path, _, run = rrd
+    res = _rerun("print", "-vvv", str(path))  # -vvv prints the blueprint tables
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out[-2000:]
+    for view in (
+        "Scene",
+        "Hip camera",
+        "Assistance torque (Nm): commanded vs delivered",
+        "Back EMG (fraction of MVC)",
+        "Leg and trunk-flexor EMG (fraction of MVC)",
+        "Lift phase",
+    ):
+        assert view in out, f"view {view!r} missing from the recording's blueprint"
+    # back and legs split the EMG columns between them, none lost, none twice
+    emg = [c for c in run["timeseries"] if c.startswith("emg_")]
+    back = [c for c in emg if c[4:].startswith(BACK_PREFIXES)]
+    assert {"emg_esl_l", "emg_esi_r", "emg_mf_l"} <= set(back)
+    assert not any(c[4:].startswith(("bf", "rf")) for c in back)
+    assert blueprint(run["timeseries"]) is not None

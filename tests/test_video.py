@@ -124,3 +124,44 @@ def test_inset_draws_selected_and_decided_boxes():
     dec = decision_at(decisions, 1.2, 2)
     out = draw_inset(rgb, det, dec)
     assert tuple(out[40, 150]) == CLASS_COLORS[2]  # decided: colour of the predicted class
+
+
+def test_inset_shows_confident_boxes_and_the_decision_once():
+    """Low-confidence detections are not drawn; a decision lands on one box, never on every
+    detection matched to the decided box; only the selected and the decided box have labels."""
+    from exolift.experiments.media.video import SEEN_COLOR, inset_annotations
+    from exolift.perception.selection import CONFIDENCE_THRESHOLD
+
+    det = InsetDetections(
+        boxes=np.array(
+            [
+                [10, 20, 60, 80],
+                [12, 22, 58, 78],
+                [150, 40, 220, 120],
+                [240, 40, 300, 100],
+                [100, 100, 120, 120],
+            ],
+            float,
+        ),
+        scores=np.array([0.9, 0.95, 0.8, 0.7, 0.05]),
+        names=["box_b0", "box_b0", "box_b1", "box_b2", "box_b1"],
+        distance_m=np.array([3.0, 3.0, 1.5, 2.5, 1.4]),
+        selected=2,
+        trigger=True,
+        source="detector",
+    )
+    assert det.scores[4] < CONFIDENCE_THRESHOLD
+    dec = {"box": "box_b0", "predicted_class": 1, "true_class": 1, "decided_at_s": 1.0}
+    ann = inset_annotations(det, dec)
+    assert len(ann) == 4  # the 0.05 detection is gone
+    decided = [a for a in ann if a[1] == CLASS_COLORS[1]]
+    assert len(decided) == 1 and decided[0][0] == (12, 22, 58, 78)  # the better of the two b0
+    assert decided[0][3] == "medium (true medium)"
+    labelled = [a for a in ann if a[3]]
+    assert [a[3] for a in labelled] == ["medium (true medium)", "selected 1.5 m TRIGGER"]
+    assert sum(a[1] == SEEN_COLOR for a in ann) == 2
+    # the decision on the selected box: one annotation, in the class colour
+    ann = inset_annotations(det, {**dec, "box": "box_b1"})
+    assert [a[0] for a in ann if a[1] == CLASS_COLORS[1]] == [(150, 40, 220, 120)]
+    abst = inset_annotations(det, {**dec, "abstained": True})
+    assert [a[3] for a in abst if a[3] == "abstained"] == ["abstained"]

@@ -9,8 +9,8 @@ Every number is set beside the paper's; a verdict says whether they agree by a s
 (the paper's value inside the virtual cohort's 95 % confidence interval, or the same
 significance decision). Nothing is tuned to agree.
 
-Figures are drawn with Pillow (:mod:`experiments.analysis._draw`): matplotlib is not
-installed in this environment.
+Figures are drawn with matplotlib (:mod:`experiments.analysis.figures`): PNG at 300 dpi
+and SVG beside each.
 """
 
 from __future__ import annotations
@@ -23,8 +23,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from exolift.experiments.analysis import AnalysisError, optspace, questionnaire, stats
-from exolift.experiments.analysis import _draw as dr
+from exolift.experiments.analysis import AnalysisError, figures, optspace, questionnaire, stats
 from exolift.io import atomic_dir, atomic_path, write_text_atomic
 from exolift.provenance import provenance
 
@@ -88,12 +87,53 @@ def validate_results(df: pd.DataFrame) -> None:
             raise AnalysisError(f"results: column {c} has NaN or inf")
 
 
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())[:200]
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    """``path`` as a table, or a one-line :class:`AnalysisError` naming it."""
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises several kinds on a corrupt file
+        raise AnalysisError(
+            f"{path} is not a readable parquet file ({_why(exc)}); remove it or rebuild it "
+            "with exolift report DIR --rebuild"
+        ) from None
+
+
+def _read_results(path: Path) -> pd.DataFrame:
+    """``results.parquet``, read and checked (:func:`validate_results`), errors naming it."""
+    results = _read_parquet(path)
+    try:
+        validate_results(results)
+    except AnalysisError as exc:
+        raise AnalysisError(
+            f"{path}: {exc}; rebuild it with exolift report DIR --rebuild"
+        ) from None
+    return results
+
+
 def _read_optional(path: Path) -> pd.DataFrame | None:
-    return pd.read_parquet(path) if path.exists() else None
+    return _read_parquet(path) if path.exists() else None
 
 
 def _read_json(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AnalysisError(
+            f"{path} is not valid JSON ({_why(exc)}); remove it and rerun exolift report DIR"
+        ) from None
+    if not isinstance(obj, dict):
+        raise AnalysisError(
+            f"{path} holds {type(obj).__name__}, not a JSON object; remove it and rerun "
+            "exolift report DIR"
+        )
+    return obj
 
 
 def _write_parquet_atomic(path: Path, df: pd.DataFrame) -> Path:
@@ -171,8 +211,7 @@ def analyse_campaign(
     res_path = d / "results.parquet"
     if not res_path.exists():
         raise AnalysisError(f"{d}: no results.parquet")
-    results = pd.read_parquet(res_path)
-    validate_results(results)
+    results = _read_results(res_path)
     q = _read_optional(d / "questionnaire.parquet")
     prefs = _read_optional(d / "preferences.parquet")
     written = []
@@ -430,6 +469,21 @@ def _md_table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
     return "\n".join(out)
 
 
+def _pm_se(mean: float, se: float) -> str:
+    """``mean ± SE``; a single subject has no SE and says so instead of printing ``nan``."""
+    if se is None or not math.isfinite(se):
+        return f"{mean:.2f} (n = 1, no interval)"
+    return f"{mean:.2f} ± {se:.2f}"
+
+
+def _kind_label(r: dict) -> str:
+    """An optimum's kind as the record says: ``interior``, or the edge it lies on."""
+    if r["kind"] == "interior":
+        return "interior"
+    edge = "strong" if r["assistance_opt"] > 0 else "low"
+    return f"{r['kind']} (A = {r['assistance_opt']:+.0f}, {edge} edge)"
+
+
 def _reduction_table(results: pd.DataFrame, protocol: str) -> str:
     r = results[results["protocol"] == protocol]
     rows = []
@@ -444,8 +498,8 @@ def _reduction_table(results: pd.DataFrame, protocol: str) -> str:
                     "group": grp,
                     "condition": rec["condition"],
                     "payload": f"{rec['payload_kg']:g} kg",
-                    "mean": f"{rec['reduction_mean_pct']:.2f} ± {rec['se_mean_pct']:.2f}",
-                    "peak": f"{rec['reduction_peak_pct']:.2f} ± {rec['se_peak_pct']:.2f}",
+                    "mean": _pm_se(rec["reduction_mean_pct"], rec["se_mean_pct"]),
+                    "peak": _pm_se(rec["reduction_peak_pct"], rec["se_peak_pct"]),
                     "n": rec["n_subjects"],
                 }
             )
@@ -473,27 +527,32 @@ def write_report(campaign_dir: str | Path) -> list[Path]:
     res_path = d / "results.parquet"
     if not res_path.exists():
         raise AnalysisError(f"{d}: no results.parquet (run the campaign first)")
-    results = pd.read_parquet(res_path)
-    validate_results(results)
+    results = _read_results(res_path)
     opt = _read_json(d / "optimization.json")
     st = _read_json(d / "stats.json")
 
-    figs: list[str] = []
-    with atomic_dir(d / "figures") as tmp:
+    figs: list[str] = []  # the PNGs, embedded in report.md
+    files: list[str] = []  # every file written (PNG and SVG)
+
+    def keep(drawn: figures.Drawn | None) -> None:
+        if drawn is not None:
+            figs.append(drawn.png.name)
+            files.extend(p.name for p in drawn.paths)
+
+    # the report regenerates its own figures folder (refused if exolift did not write it)
+    with atomic_dir(d / "figures", overwrite=True, kind="campaign figures") as tmp:
         if opt and opt.get("grid"):
-            figs.append(fig_surfaces(opt, tmp / "optimization_surfaces.png").name)
-            figs.append(fig_gradient(opt, tmp / "gradient_fit.png").name)
+            keep(fig_surfaces(opt, tmp / "optimization_surfaces.png", _opt_samples(d, results)))
+            keep(fig_gradient(opt, tmp / "gradient_fit.png"))
         if st and "pipeline" in st:
-            figs.append(fig_confusion(st["pipeline"], tmp / "confusion_matrix.png").name)
+            keep(fig_confusion(st["pipeline"], tmp / "confusion_matrix.png"))
         for proto in ("baseline", "validation"):
             if (results["protocol"] == proto).any():
                 for stat in ("mean", "peak"):
-                    p = fig_boxplots(results, proto, stat, tmp / f"emg_{proto}_{stat}.png")
-                    if p is not None:
-                        figs.append(p.name)
+                    keep(fig_boxplots(results, proto, stat, tmp / f"emg_{proto}_{stat}.png"))
     md = render_markdown(d, results, opt, st, figs)
     report = write_text_atomic(d / "report.md", md)
-    return [report, *[d / "figures" / f for f in figs]]
+    return [report, *[d / "figures" / f for f in files]]
 
 
 def render_markdown(
@@ -551,13 +610,16 @@ def render_markdown(
             "",
         ]
     if opt:
+        slices = opt.get("optimal_assistance", [])
+        n_inner = sum(r["kind"] == "interior" for r in slices)
         lines += [
             "## Optimisation space",
             "",
             f"J_EMG in J_tot: `{opt.get('emg_metric')}`. "
             f"{opt.get('total', {}).get('normalisation', '')}. "
-            "Optima from dJ_tot/dA = 0 per payload slice; `boundary` where J_tot has no "
-            "interior zero on [-1, 1] (not used in the fit).",
+            f"Of {len(slices)} payload slices, {n_inner} have an `interior` optimum (a zero of "
+            f"dJ_tot/dA inside [-1, 1]) and {len(slices) - n_inner} a `boundary` one (J_tot "
+            "maximal at an edge, no interior zero; not used in the fit).",
             "",
         ]
         optrows = [
@@ -565,7 +627,7 @@ def render_markdown(
                 "p": f"{r['payload_kg']:.2f}",
                 "a": f"{r['assistance_opt']:.3f}",
                 "pct": f"{r['assistance_pct']:.1f}",
-                "kind": r["kind"],
+                "kind": _kind_label(r),
             }
             for r in opt.get("optimal_assistance", [])
             if abs(r["payload_kg"] - round(r["payload_kg"])) < 1e-6
@@ -659,141 +721,53 @@ def render_markdown(
 # ------------------------------------------------------------------------------- figures
 
 
-def fig_surfaces(opt: dict, path: Path) -> Path:
-    g = opt["grid"]
-    a, p = np.asarray(g["assistance"]), np.asarray(g["payload"])
-    panels = [(k, np.asarray(v)) for k, v in g["surfaces"].items()] + [
-        ("j_tot", np.asarray(g["j_tot"]))
-    ]
-    ncol = 3
-    nrow = math.ceil(len(panels) / ncol)
-    w, h = 300, 240
-    fig = dr.Figure(
-        ncol * (w + 90) + 40, nrow * (h + 90) + 50, "Optimisation functions (GP posterior means)"
-    )
-    for i, (name, z) in enumerate(panels):
-        x0 = 70 + (i % ncol) * (w + 90)
-        y0 = 70 + (i // ncol) * (h + 90)
-        ax = fig.axes(
-            (x0, y0, x0 + w - 40, y0 + h - 40),
-            (a[0], a[-1]),
-            (optspace.payload_kg(p[0]), optspace.payload_kg(p[-1])),
-            title=name,
-            xlabel="assistance (-1 low, +1 strong)",
-            ylabel="payload kg",
-        )
-        vmin, vmax = ax.heatmap(z)
-        ax.frame()
-        ax.colourbar(vmin, vmax)
-    return fig.save(path)
+def _paper_emg(protocol: str, stat: str) -> dict[tuple[str, str, float], float]:
+    """The paper's EMG reductions (%) by (condition, muscle group, payload kg)."""
+    k = 0 if stat == "mean" else 1
+    if protocol == "baseline":
+        out = {("strong", "back", kg): v[k] for kg, v in PAPER_BASELINE_STRONG_BACK.items()}
+        if stat == "peak":
+            out[("strong", "leg", 5.0)] = PAPER_BASELINE_STRONG_LEG_PEAK_5KG
+        return out
+    return {
+        (cond, "back", kg): v[k]
+        for kg, conds in PAPER_VALIDATION_BACK.items()
+        for cond, v in conds.items()
+    }
 
 
-def fig_gradient(opt: dict, path: Path) -> Path:
-    g = opt["grid"]
-    fig = dr.Figure(620, 560, "J_tot, optimal assistance per payload and the exponential fit")
-    ax = fig.axes(
-        (80, 60, 500, 440),
-        (-1, 1),
-        (-1, 1),
-        xlabel="assistance A (normalised)",
-        ylabel="payload P (normalised)",
-    )
-    vmin, vmax = ax.heatmap(np.asarray(g["j_tot"]))
-    opts = opt.get("optimal_assistance", [])
-    inner = [r for r in opts if r["kind"] == "interior"]
-    bnd = [r for r in opts if r["kind"] != "interior"]
-    ax.points([r["assistance_opt"] for r in inner], [r["payload"] for r in inner])
-    ax.points([r["assistance_opt"] for r in bnd], [r["payload"] for r in bnd], col=(255, 255, 255))
-    xs = np.linspace(-1, 1, 200)
-    fit = opt.get("exponential_fit")
-    if fit:
-        ax.line(xs, fit["a"] * np.exp(fit["b"] * xs) + fit["c"], col=(255, 255, 255), width=3)
-    pa = optspace.PAPER
-    ax.line(xs, pa["a"] * np.exp(pa["b"] * xs) + pa["c"], col=(255, 127, 14), width=2)
-    ax.frame()
-    ax.colourbar(vmin, vmax, "J_tot")
-    fig.legend(
-        (90, 492),
-        [
-            ("optima (red: interior, white: boundary)", (214, 39, 40)),
-            ("fit to these optima (white)", (255, 255, 255)),
-            ("paper: 0.72 exp(1.1 A) - 1.2", (255, 127, 14)),
-        ],
-    )
-    return fig.save(path)
-
-
-def fig_confusion(pipe: dict, path: Path) -> Path:
-    cm = np.asarray(pipe["confusion_matrix"]["counts"], float)
-    rows = pipe["confusion_matrix"]["rows_true"]
-    cols = pipe["confusion_matrix"]["columns_predicted"]
-    cell = 80
-    fig = dr.Figure(
-        140 + cell * len(cols) + 60,
-        110 + cell * len(rows) + 60,
-        f"Pipeline confusion matrix (accuracy {100 * pipe['accuracy']:.1f} %)",
-    )
-    x0, y0 = 120, 70
-    tot = cm.sum(axis=1, keepdims=True)
-    frac = np.divide(cm, tot, out=np.zeros_like(cm), where=tot > 0)
-    for i in range(len(rows)):
-        for j in range(len(cols)):
-            box = (x0 + j * cell, y0 + i * cell, x0 + (j + 1) * cell, y0 + (i + 1) * cell)
-            fig.draw.rectangle(box, fill=dr.colour(frac[i, j]), outline="black")
-            fig.text(
-                ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2),
-                f"{int(cm[i, j])}",
-                fill="white" if frac[i, j] < 0.6 else "black",
-                anchor="mm",
-            )
-        fig.text((x0 - 8, y0 + (i + 0.5) * cell), rows[i], anchor="rm")
-    for j, c in enumerate(cols):
-        fig.text((x0 + (j + 0.5) * cell, y0 + len(rows) * cell + 8), c, anchor="ma")
-    fig.text(
-        (x0 + len(cols) * cell / 2, y0 + len(rows) * cell + 30), "predicted (on time)", anchor="ma"
-    )
-    fig.vtext((30, y0 + len(rows) * cell / 2), "true class")
-    return fig.save(path)
-
-
-def fig_boxplots(results: pd.DataFrame, protocol: str, stat: str, path: Path) -> Path | None:
-    r = results[(results["protocol"] == protocol) & (results["condition"] != "no_exo")]
-    if r.empty:
+def _opt_samples(d: Path, results: pd.DataFrame) -> pd.DataFrame | None:
+    """The samples the optimisation surfaces were fitted to, rebuilt from the folder's tables."""
+    try:
+        q = _read_optional(d / "questionnaire.parquet")
+        prefs = _read_optional(d / "preferences.parquet")
+        qb = q[q["protocol"] == "baseline"] if q is not None and "protocol" in q else q
+        prf = questionnaire.preference_samples(prefs) if prefs is not None and len(prefs) else None
+        return optspace.samples_from_tables(results[results["protocol"] == "baseline"], qb, prf)
+    except (AnalysisError, KeyError):
         return None
-    col = f"reduction_{stat}_pct"
-    per = r.groupby(["condition", "payload_kg", "muscle", "subject_id"], as_index=False)[col].mean()
-    conds = [c for c in CONDITION_ORDER if c in set(per["condition"])]
-    muscles = sorted(set(per["muscle"]), key=lambda m: (m[:2] not in ("es",), m))
-    payloads = sorted(set(per["payload_kg"].astype(float)))
-    lo, hi = float(per[col].min()), float(per[col].max())
-    pad = 0.05 * (hi - lo if hi > lo else 1.0)
-    w, h = 120 + 70 * len(muscles), 260
-    fig = dr.Figure(
-        w + 40,
-        60 + len(payloads) * (h + 40) + 30 + 18 * len(conds),
-        f"{protocol}: EMG {stat} reduction vs no exoskeleton (per subject)",
+
+
+def fig_surfaces(opt: dict, path: Path, samples: pd.DataFrame | None = None) -> figures.Drawn:
+    return figures.surfaces(opt, path, samples=samples)
+
+
+def fig_gradient(opt: dict, path: Path) -> figures.Drawn:
+    return figures.gradient_fit(opt, path)
+
+
+def fig_confusion(pipe: dict, path: Path) -> figures.Drawn:
+    return figures.confusion_matrix(pipe, path)
+
+
+def fig_boxplots(
+    results: pd.DataFrame, protocol: str, stat: str, path: Path
+) -> figures.Drawn | None:
+    return figures.emg_reduction(
+        results,
+        protocol,
+        stat,
+        path,
+        paper=_paper_emg(protocol, stat),
+        condition_order=CONDITION_ORDER,
     )
-    for k, kg in enumerate(payloads):
-        y0 = 60 + k * (h + 40)
-        ax = fig.axes(
-            (80, y0, w, y0 + h - 30),
-            (-0.5, len(muscles) - 0.5),
-            (lo - pad, hi + pad),
-            title=f"{kg:g} kg",
-            ylabel=f"{stat} reduction %",
-        )
-        ax.frame(xticks=range(len(muscles)), xticklabels=muscles, grid=True)
-        ax.hline(0.0)
-        bw = 0.8 / len(conds)
-        for i, m in enumerate(muscles):
-            for j, c in enumerate(conds):
-                v = per[
-                    (per["muscle"] == m)
-                    & (per["condition"] == c)
-                    & np.isclose(per["payload_kg"], kg)
-                ][col]
-                ax.boxplot(i - 0.4 + bw * (j + 0.5), v.to_numpy(), bw * 0.9, dr.PALETTE[j])
-    fig.legend(
-        (90, 60 + len(payloads) * (h + 40)), [(c, dr.PALETTE[j]) for j, c in enumerate(conds)]
-    )
-    return fig.save(path)

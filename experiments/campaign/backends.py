@@ -6,10 +6,12 @@ A backend only has to run ``fn(*args)`` somewhere and hand back a
 
 * :class:`LocalBackend` (``--backend local``): a :class:`~concurrent.futures.ProcessPoolExecutor`
   of ``W`` worker processes started with the *spawn* method (forking after a GL context hangs,
-  and spawn gives every trial a fresh interpreter state on any platform).
+  and spawn gives every trial a fresh interpreter state on any platform). Workers exit when
+  their driver dies (:func:`watch_parent`) and are terminated when it stops on an error.
 * :class:`RayBackend` (``--backend ray``, the ``ray`` extra): the same function submitted as a
-  Ray remote task (``num_cpus=1``) on a local Ray instance or a cluster (``--ray-address`` or
-  ``RAY_ADDRESS``). Ray is imported only here, only when asked for.
+  Ray remote task (``num_cpus=1``) on a local Ray instance (bound to the loopback address, no
+  dashboard) or a cluster (``--ray-address`` or ``RAY_ADDRESS``). Ray is imported only here,
+  only when asked for.
 * :class:`InProcessBackend`: runs each call at once in this process (tests, debugging).
 
 ``ships_files``: whether a worker should return its trial folder's files to the driver instead
@@ -23,6 +25,9 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import signal
+import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -73,8 +78,61 @@ class InProcessBackend(Backend):
         return fut
 
 
+def watch_parent(
+    ppid: int,
+    *,
+    interval_s: float = 1.0,
+    exit_fn: Callable[[int], object] = os._exit,
+    getppid: Callable[[], int] = os.getppid,
+) -> None:
+    """Return (after ``exit_fn(1)``) once this process's parent is no longer ``ppid``.
+
+    A worker's parent is the campaign's driver; when it dies (killed, crashed) the worker is
+    re-parented and ``getppid()`` changes, so the worker exits instead of running on alone.
+    """
+    while getppid() == ppid:
+        time.sleep(interval_s)
+    exit_fn(1)
+
+
+_IN_TASK = False
+
+
+def _terminate_worker(signum, frame):
+    if not _IN_TASK:  # idle: nothing to clean up
+        os._exit(128 + signum)
+    from exolift.io import terminated
+
+    raise terminated(signum)
+
+
+def _call_in_worker(fn: Callable, *args: Any):
+    """Run ``fn(*args)`` in a local worker, marked busy (SIGTERM then cleans up and raises)."""
+    global _IN_TASK
+    _IN_TASK = True
+    try:
+        return fn(*args)
+    finally:
+        _IN_TASK = False
+
+
+def worker_init(ppid: int, interval_s: float = 1.0) -> None:
+    """Initializer of a local worker: exit when the driver ``ppid`` dies (a daemon thread
+    running :func:`watch_parent`); SIGTERM / SIGINT during a trial raise, so a trial folder
+    being written is removed, and end an idle worker at once."""
+    threading.Thread(
+        target=watch_parent,
+        args=(ppid,),
+        kwargs={"interval_s": interval_s},
+        name="exolift-parent-watch",
+        daemon=True,
+    ).start()
+    for sig in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C reaches the workers too
+        signal.signal(sig, _terminate_worker)
+
+
 class LocalBackend(Backend):
-    """``workers`` spawned worker processes on this machine."""
+    """``workers`` spawned worker processes on this machine; they exit if the driver dies."""
 
     name = "local"
 
@@ -83,13 +141,26 @@ class LocalBackend(Backend):
             raise BackendError(f"--workers must be at least 1, got {workers}")
         self.workers = int(workers)
         self._pool = cf.ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")
+            max_workers=self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=worker_init,
+            initargs=(os.getpid(),),
         )
 
     def submit(self, fn, *args) -> cf.Future:
-        return self._pool.submit(fn, *args)
+        return self._pool.submit(_call_in_worker, fn, *args)
 
     def shutdown(self, cancel: bool = False) -> None:
+        if cancel:  # an error or a signal in the driver: stop the running trials too
+            procs = list((getattr(self._pool, "_processes", None) or {}).values())
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(timeout=10)
+                if p.is_alive():
+                    p.kill()
         self._pool.shutdown(wait=True, cancel_futures=cancel)
 
 
@@ -103,6 +174,15 @@ def import_ray():
             "install it with: pip install exolift[ray]"
         ) from exc
     return ray
+
+
+#: What a local Ray instance that exolift starts is told: listen on the loopback address
+#: only (``_node_ip_address``), no dashboard (docs/campaigns.md).
+LOCAL_RAY_INIT = {
+    "_node_ip_address": "127.0.0.1",
+    "include_dashboard": False,
+    "dashboard_host": "127.0.0.1",
+}
 
 
 class RayBackend(Backend):
@@ -129,8 +209,10 @@ class RayBackend(Backend):
             kw: dict = {"ignore_reinit_error": True, "log_to_driver": False}
             if address:
                 kw["address"] = address
-            elif workers:
-                kw["num_cpus"] = int(workers)
+            else:  # a local instance: on the loopback address only, no dashboard
+                kw.update(LOCAL_RAY_INIT)
+                if workers:
+                    kw["num_cpus"] = int(workers)
             if runtime_env:
                 kw["runtime_env"] = runtime_env
             try:

@@ -10,13 +10,17 @@ from __future__ import annotations
 import numpy as np
 
 from exolift.errors import InvalidInputError
-from exolift.sim.anthropometry import Subject
+from exolift.sim.anthropometry import (  # noqa: F401 (MEAN_SUBJECT re-exported)
+    COHORT_HEIGHT_M,
+    COHORT_MASS_KG,
+    MEAN_SUBJECT,
+    Subject,
+)
 
-HEIGHT_M = (1.760, 0.053)
-MASS_KG = (72.0, 8.2)
+HEIGHT_M = COHORT_HEIGHT_M
+MASS_KG = COHORT_MASS_KG
 HEIGHT_LIMITS_M = (1.60, 2.00)
 MASS_LIMITS_KG = (50.0, 110.0)
-MEAN_SUBJECT = Subject(height_m=HEIGHT_M[0], mass_kg=MASS_KG[0], id="mean")
 
 
 def virtual_subject(n: int, *, cohort_seed: int = 0) -> Subject:

@@ -6,12 +6,12 @@ number of workers.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from exolift.errors import ExoliftError
+from exolift.errors import ExoliftError, InvalidInputError
+from exolift.validate import boolean, number
 from exolift.vocabulary import (
     CONDITIONS,
     LEVELS,
@@ -55,6 +55,40 @@ class CampaignError(ExoliftError):
     """Bad campaign input or a folder that cannot be used (one line, shown by the CLI)."""
 
 
+class CampaignInputError(CampaignError, InvalidInputError):
+    """A campaign setting of the wrong type or out of its range."""
+
+
+def _at_least(flag: str, lo, hi, *, integer: bool = True, why: str = ""):
+    """``flag`` >= ``lo`` (one message) and <= ``hi`` (another, with the reason)."""
+
+    def check(value):
+        v = number(flag, value, integer=integer, ge=lo, error=CampaignInputError)
+        return number(flag, v, integer=integer, le=hi, why=why, error=CampaignInputError)
+
+    return check
+
+
+def _duration(value):
+    v = number("--duration-s", value, gt=0.0, error=CampaignInputError)
+    return number(
+        "--duration-s", v, le=3600.0, why="an hour of simulated time", error=CampaignInputError
+    )
+
+
+#: CampaignDesign field -> check (named by the command-line flag that sets it).
+_DESIGN_RULES = {
+    "subjects": _at_least("--subjects", 1, 1000, why="a cohort of 1000 runs for days"),
+    "seed": _at_least("--seed", 0, 2**63 - 1, why="a random seed"),
+    "cohort_seed": _at_least("--cohort-seed", 0, 2**63 - 1, why="a random seed"),
+    "duration_s": _duration,
+    "cycles": _at_least("--cycles", 1, 200, why="200 cycles take 20 min at 20 bpm"),
+    "rounds": _at_least("--rounds", 1, 100, why="each box lifted once per round"),
+    "held_out_boxes": lambda v: boolean("--held-out-boxes", v, error=CampaignInputError),
+}
+_OPTIONAL = ("duration_s", "cycles", "rounds")
+
+
 @dataclass(frozen=True)
 class CampaignDesign:
     """What a campaign runs; stored in ``campaign.json`` and compared on ``--resume``."""
@@ -77,22 +111,16 @@ class CampaignDesign:
             raise CampaignError(f"unknown design {self.design!r}; use full or fractional")
         if self.design == "fractional" and self.protocol != "baseline":
             raise CampaignError("--design fractional applies to the baseline protocol only")
-        if not isinstance(self.subjects, int) or self.subjects < 1:
-            raise CampaignError(f"--subjects must be at least 1, got {self.subjects}")
         from exolift.experiments.trial.options import PERCEPTION_MODES
 
         if self.perception not in PERCEPTION_MODES:
             raise CampaignError(
                 f"unknown perception {self.perception!r}; use {', '.join(PERCEPTION_MODES)}"
             )
-        if self.duration_s is not None and not (
-            math.isfinite(self.duration_s) and self.duration_s > 0
-        ):
-            raise CampaignError(f"--duration-s must be a positive number, got {self.duration_s}")
-        if self.cycles is not None and self.cycles < 1:
-            raise CampaignError(f"--cycles must be at least 1, got {self.cycles}")
-        if self.rounds is not None and self.rounds < 1:
-            raise CampaignError(f"--rounds must be at least 1, got {self.rounds}")
+        for name, rule in _DESIGN_RULES.items():
+            value = getattr(self, name)
+            if value is not None or name not in _OPTIONAL:
+                object.__setattr__(self, name, rule(value))
 
     def motion(self):
         """The trials' :class:`sim.motion.MotionParams`."""

@@ -33,13 +33,19 @@ from exolift.experiments.campaign.design import CampaignDesign, TrialTask, plan,
 from exolift.experiments.campaign.state import (
     _clean_debris,
     _now,
+    campaign_lock,
+    check_campaign_out,
     load_campaign,
     one_line,
     open_campaign,
     trial_complete,
     write_files_atomic,
 )
-from exolift.experiments.campaign.tables import build_and_analyse
+from exolift.experiments.campaign.tables import build_and_analyse, trial_problem
+from exolift.io import HIDDEN
+
+#: A rough size of one trial folder (for the free-space check before a campaign starts).
+TRIAL_BYTES = 5_000_000
 
 
 def default_trial_fn(spec, opts):
@@ -94,7 +100,11 @@ def execute_trial(
             with tempfile.TemporaryDirectory(prefix="exolift-trial-") as tmp:
                 out = Path(tmp) / tid
                 write_trial(out, run)
-                files = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+                files = {
+                    p.name: p.read_bytes()
+                    for p in sorted(out.iterdir())
+                    if p.is_file() and p.name not in HIDDEN
+                }
         return {
             "trial_id": tid,
             "status": "done",
@@ -123,6 +133,8 @@ class CampaignOutcome:
     failures: dict[str, str]
     analysis_error: str | None = None
     written: list[Path] = field(default_factory=list)
+    #: trial id -> why its finished-looking folder did not validate (redone on --resume)
+    redone_invalid: dict[str, str] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -135,6 +147,7 @@ def run_campaign(
     backend: Backend,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     trial_fn: Callable | None = None,
     analyse: bool = True,
     progress: bool = True,
@@ -146,27 +159,57 @@ def run_campaign(
     ``results.parquet`` is built and, with ``analyse``, the analysis and report are written
     (an analysis error is reported in the outcome, the trial folders stay).
     ``stop_after``: stop submitting after that many trials finished (for tests of resume).
-    """
-    from exolift.experiments.progress import Progress
 
+    ``out`` is new, or a campaign folder exolift wrote (finished with ``resume``, started again
+    with ``overwrite``); anything else is refused before any work (:func:`check_campaign_out`).
+    The folder is locked while the campaign runs (:func:`campaign_lock`): a second runner is
+    refused with the pid of the first.
+    """
     out = Path(out)
     t0 = time.perf_counter()
     preflight(design)
-    state = open_campaign(out, design, resume=resume)
+    tasks = plan(design)
+    check_campaign_out(out, resume=resume, overwrite=overwrite, size_bytes=len(tasks) * TRIAL_BYTES)
+    with campaign_lock(out):
+        state = open_campaign(out, design, resume=resume, overwrite=overwrite)
+        return _run_locked(
+            out, state, tasks, design, backend, t0, resume, trial_fn, analyse, progress, stop_after
+        )
+
+
+def _run_locked(
+    out: Path,
+    state,
+    tasks: list[TrialTask],
+    design: CampaignDesign,
+    backend: Backend,
+    t0: float,
+    resume: bool,
+    trial_fn: Callable | None,
+    analyse: bool,
+    progress: bool,
+    stop_after: int | None,
+) -> CampaignOutcome:
+    from exolift.experiments.progress import Progress
+
     trials_dir = out / "trials"
     debris = _clean_debris(trials_dir)
-    tasks = plan(design)
     todo: list[TrialTask] = []
     skipped = 0
+    invalid: dict[str, str] = {}  # finished-looking folders that do not validate: redone
     old_trials = load_campaign(out).get("trials", {}) if resume and state.path.exists() else {}
     for task in tasks:
         folder = trials_dir / task.trial_id
         prev = old_trials.get(task.trial_id, {})
         entry = {**task.to_dict(), "status": "pending", "error": None, "wall_s": None}
-        if resume and trial_complete(folder):
+        done = resume and trial_complete(folder)
+        problem = trial_problem(folder) if done else None  # a tampered or corrupt folder
+        if done and problem is None:
             entry.update(status="done", wall_s=prev.get("wall_s"))
             skipped += 1
         else:
+            if problem is not None:
+                invalid[task.trial_id] = problem
             if folder.exists():
                 shutil.rmtree(folder)
             todo.append(task)
@@ -180,6 +223,7 @@ def run_campaign(
             "to_run": len(todo),
             "skipped_done": skipped,
             "removed_debris": debris,
+            "redone_invalid": invalid,
         }
     )
     state.save()
@@ -247,6 +291,7 @@ def run_campaign(
         failed=len(failures),
         wall_s=time.perf_counter() - t0,
         failures=failures,
+        redone_invalid=invalid,
     )
     state.history[-1]["wall_s"] = round(outcome.wall_s, 3)
     state.save()

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import fcntl
 import json
+import os
 import re
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,10 +19,20 @@ from exolift.experiments.campaign.design import (
     CampaignError,
     conditions,
 )
-from exolift.io import atomic_dir, write_text_atomic
+from exolift.io import (
+    atomic_dir,
+    check_output,
+    read_marker,
+    special_path,
+    write_marker,
+    write_text_atomic,
+)
 from exolift.provenance import provenance
 
 STATUSES = ("pending", "running", "done", "failed")
+
+#: The lock file inside a campaign folder while a campaign runs there (holds the runner's pid).
+LOCK = ".exolift-lock"
 
 
 def one_line(exc: BaseException) -> str:
@@ -127,13 +141,110 @@ def load_campaign(out: Path) -> dict:
         ) from exc
 
 
-def open_campaign(out: Path, design: CampaignDesign, *, resume: bool) -> CampaignState:
-    """The folder's state: new, or the existing one on ``--resume`` (same design only)."""
+def _legacy_campaign(out: Path) -> bool:
+    """A campaign folder written before exolift marked its folders (``campaign.json`` says so)."""
+    try:
+        info = json.loads((out / "campaign.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and info.get("kind") == "exolift campaign"
+
+
+def check_campaign_out(
+    out: str | Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    size_bytes: int = 0,
+    flag: str = "--out",
+) -> Path:
+    """Refuse, before anything is written, a campaign folder exolift may not use; returns it.
+
+    Allowed: a new or empty folder; a campaign folder exolift wrote, with ``resume`` (finish
+    it) or ``overwrite`` (start again); another folder exolift wrote, with ``overwrite``. A
+    folder exolift did not write, a file, the current or the home folder are refused
+    (:func:`exolift.io.check_output`), as is too little free space for ``size_bytes``.
+    """
+    out = Path(out)
+    mine = out.is_dir() and not out.is_symlink() and special_path(out.resolve()) is None
+    if mine and read_marker(out) is None and _legacy_campaign(out):
+        write_marker(out, kind="campaign")  # exolift's own campaign folder from before markers
+    marker = read_marker(out) if mine else None
+    if marker is None:
+        return check_output(out, overwrite=overwrite, size_bytes=size_bytes, flag=flag)
+    if marker.get("kind") != "campaign" and not overwrite:
+        raise CampaignError(
+            f"{flag} {out} holds exolift {marker.get('kind', 'output')} output, not a campaign; "
+            "pass --overwrite to replace it or choose another folder"
+        )
+    check_output(out, overwrite=True, size_bytes=size_bytes, flag=flag)
+    if (out / "campaign.json").exists() and not (resume or overwrite):
+        raise CampaignError(
+            f"{out} already holds a campaign; pass --resume to finish it, --overwrite to "
+            "start it again, or choose another --out"
+        )
+    return out
+
+
+@contextlib.contextmanager
+def campaign_lock(out: str | Path) -> Iterator[Path]:
+    """Hold the campaign folder ``out`` (created if new) for this process while the block runs.
+
+    An exclusive ``flock`` on ``out/.exolift-lock``, which holds this process's pid; a second
+    runner (or a ``--resume`` of a running campaign) is refused with a :class:`CampaignError`
+    naming the holder's pid. The lock goes with the process, however it ends.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+            raise CampaignError(
+                f"{out} is in use by a running campaign (pid {pid}); wait for it to finish or "
+                f"stop it (kill {pid}) before running or resuming this campaign"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            yield path
+        finally:
+            os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)
+
+
+def _empty_folder(out: Path) -> None:
+    """Remove everything in ``out`` but its lock (``--overwrite`` of a campaign folder)."""
+    for p in out.iterdir():
+        if p.name == LOCK:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def open_campaign(
+    out: Path, design: CampaignDesign, *, resume: bool, overwrite: bool = False
+) -> CampaignState:
+    """The folder's state: new, or the existing one on ``--resume`` (same design only).
+
+    With ``overwrite`` (and no ``resume``) a campaign folder exolift wrote is emptied and
+    started again. A folder exolift did not write is refused (:func:`check_campaign_out`).
+    Call it holding :func:`campaign_lock`.
+    """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise CampaignError(f"--out {out} is a file; pass a folder")
+    check_campaign_out(out, resume=resume, overwrite=overwrite)
     existing = out / "campaign.json"
     state = CampaignState(path=existing, design=design, created=_now())
+    if out.is_dir() and overwrite and not resume:
+        _empty_folder(out)
     if existing.exists():
         if not resume:
             raise CampaignError(
@@ -149,7 +260,7 @@ def open_campaign(out: Path, design: CampaignDesign, *, resume: bool) -> Campaig
             )
         state.created = old.get("created", state.created)
         state.history = list(old.get("history", []))
-    elif out.exists() and any(p for p in out.iterdir() if p.name != "trials") and not resume:
-        raise CampaignError(f"--out {out} exists and is not empty; choose a new or empty folder")
     (out / "trials").mkdir(parents=True, exist_ok=True)
+    if read_marker(out) is None:
+        write_marker(out, kind="campaign")
     return state

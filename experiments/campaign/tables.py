@@ -15,7 +15,8 @@ from exolift.experiments.campaign.state import (
     trial_complete,
     write_json_atomic,
 )
-from exolift.vocabulary import PAYLOAD_CLASSES
+from exolift.validate import shown
+from exolift.vocabulary import CONDITIONS, PAYLOAD_CLASSES, PAYLOADS_KG, PROTOCOLS
 
 #: The paper's muscles and their groups (results.parquet keeps these).
 MUSCLE_GROUPS = {
@@ -194,21 +195,185 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
     return rows
 
 
+class TrialFolderError(CampaignError):
+    """A finished-looking trial folder whose files do not hold what a trial writes."""
+
+
+def _finite(where: str, value, *, none_ok: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+        raise TrialFolderError(f"{where} is {shown(value)}, not a finite number")
+
+
+def check_summary(summary, path: Path | str) -> dict:
+    """``summary`` (a trial's ``summary.json``) if it holds what :func:`trial_rows` and
+    :func:`decision_rows` read; else a one-line :class:`TrialFolderError` naming ``path`` and
+    what is wrong."""
+    try:
+        _check_summary(summary)
+    except TrialFolderError as exc:
+        raise TrialFolderError(
+            f"{path}: {exc}; redo the trial (exolift campaign --resume)"
+        ) from None
+    return summary
+
+
+def _check_summary(s) -> None:
+    if not isinstance(s, dict):
+        raise TrialFolderError(f"holds {type(s).__name__}, not a JSON object")
+    for key in ("protocol", "condition", "subject", "metrics"):
+        if key not in s:
+            raise TrialFolderError(f"lacks {key!r}")
+    if s["protocol"] not in PROTOCOLS:
+        raise TrialFolderError(f"protocol {shown(s['protocol'])} is not baseline or validation")
+    if s["condition"] not in CONDITIONS:
+        raise TrialFolderError(f"condition {shown(s['condition'])} is not a known condition")
+    subj = s["subject"]
+    if not isinstance(subj, dict) or not isinstance(subj.get("id"), str):
+        raise TrialFolderError("subject.id is missing")
+    _finite("subject.height_m", subj.get("height_m"))
+    m = s["metrics"]
+    if not isinstance(m, dict):
+        raise TrialFolderError("metrics is not an object")
+    emg = m.get("emg")
+    if not isinstance(emg, dict) or not emg:
+        raise TrialFolderError("metrics.emg is missing or empty")
+    for muscle, v in emg.items():
+        if not isinstance(v, dict):
+            raise TrialFolderError(f"metrics.emg.{muscle} is not an object")
+        for stat in ("mean", "peak"):
+            _finite(f"metrics.emg.{muscle}.{stat}", v.get(stat))
+    for key in ("l5s1_moment_peak_nm", "exo_hip_torque_peak_nm", "sea_tracking_rmse_nm"):
+        _finite(f"metrics.{key}", m.get(key), none_ok=True)
+    cycles = m.get("lift_cycles", [])
+    if not isinstance(cycles, list):
+        raise TrialFolderError("metrics.lift_cycles is not a list")
+    for i, c in enumerate(cycles):
+        if not isinstance(c, dict) or not isinstance(c.get("box"), str):
+            raise TrialFolderError(f"metrics.lift_cycles[{i}] lacks its box")
+        for key in ("start_s", "onset_s", "end_s"):
+            _finite(f"metrics.lift_cycles[{i}].{key}", c.get(key))
+    if s["protocol"] == "baseline":
+        if s.get("payload_kg") not in PAYLOADS_KG or isinstance(s.get("payload_kg"), bool):
+            raise TrialFolderError(f"payload_kg {shown(s.get('payload_kg'))} is not 5, 10 or 15")
+    else:
+        boxes = s.get("boxes")
+        if not isinstance(boxes, list) or not boxes:
+            raise TrialFolderError("boxes is missing or empty")
+        for i, b in enumerate(boxes):
+            if not isinstance(b, dict) or not isinstance(b.get("id"), str):
+                raise TrialFolderError(f"boxes[{i}] lacks its id")
+            _finite(f"boxes[{i}].mass_kg", b.get("mass_kg"))
+            if "class" in b and b["class"] not in range(len(PAYLOAD_CLASSES)):
+                raise TrialFolderError(f"boxes[{i}].class {shown(b['class'])} is not 0, 1 or 2")
+    per = s.get("perception")
+    if per:
+        if not isinstance(per, dict) or not isinstance(per.get("decisions", []), list):
+            raise TrialFolderError("perception.decisions is not a list")
+        for i, d in enumerate(per.get("decisions", [])):
+            where = f"perception.decisions[{i}]"
+            if not isinstance(d, dict) or not isinstance(d.get("box_id"), str):
+                raise TrialFolderError(f"{where} lacks its box_id")
+            _finite(f"{where}.decided_at_s", d.get("decided_at_s"))
+            _finite(f"{where}.lift_onset_s", d.get("lift_onset_s"), none_ok=True)
+            for key in ("predicted_class", "true_class"):
+                v = d.get(key)
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise TrialFolderError(f"{where}.{key} is {shown(v)}, not a class index")
+
+
+#: Columns of timeseries.parquet that the results read (the rest is optional).
+TIMESERIES_NEEDED = ("time_s", "trunk_flexion_rad", "exo_hip_torque_nm")
+
+
+def read_summary(folder: Path) -> dict:
+    """A trial folder's ``summary.json``, checked (:func:`check_summary`)."""
+    path = folder / "summary.json"
+    try:
+        summary = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TrialFolderError(
+            f"{path} is missing; redo the trial (exolift campaign --resume)"
+        ) from None
+    except (OSError, ValueError) as exc:
+        raise TrialFolderError(
+            f"{path} is not readable JSON ({one_line(exc)}); redo the trial "
+            "(exolift campaign --resume)"
+        ) from None
+    return check_summary(summary, path)
+
+
+def read_timeseries(folder: Path):
+    """A trial folder's ``timeseries.parquet`` (None if absent), checked for the columns the
+    results read and a finite, increasing time."""
+    import pandas as pd
+
+    path = folder / "timeseries.parquet"
+    if not path.exists():
+        return None
+    try:
+        ts = pd.read_parquet(path)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises several kinds on a corrupt file
+        raise TrialFolderError(
+            f"{path} is not a readable parquet file ({one_line(exc)}); redo the trial "
+            "(exolift campaign --resume)"
+        ) from None
+    missing = [c for c in TIMESERIES_NEEDED if c not in ts.columns]
+    if missing:
+        raise TrialFolderError(f"{path} lacks columns {', '.join(missing)}; redo the trial")
+    t = ts["time_s"].to_numpy(float)
+    if len(t) == 0 or not np.isfinite(t).all() or (np.diff(t) < 0).any():
+        raise TrialFolderError(f"{path}: time_s is empty, not finite or decreasing; redo the trial")
+    return ts
+
+
+def trial_problem(folder: Path) -> str | None:
+    """Why ``folder`` does not hold a usable finished trial (None: it does)."""
+    try:
+        read_summary(folder)
+        read_timeseries(folder)
+    except TrialFolderError as exc:
+        return str(exc)
+    return None
+
+
+def missing_trials(out: str | Path) -> tuple[list[str], int]:
+    """(ids of the planned trials whose folder is not finished, number planned) of a campaign
+    folder; ``([], 0)`` without ``campaign.json`` (nothing is known to be planned)."""
+    from exolift.experiments.campaign.design import CampaignDesign, plan
+
+    out = Path(out)
+    if not (out / "campaign.json").exists():
+        return [], 0
+    meta = load_campaign(out)
+    if not isinstance(meta, dict) or not isinstance(meta.get("design"), dict):
+        raise CampaignError(f"{out / 'campaign.json'} has no design; is it a campaign folder?")
+    try:
+        design = CampaignDesign.from_dict(meta["design"])
+    except (ExoliftError, TypeError) as exc:
+        raise CampaignError(f"{out / 'campaign.json'}: bad design ({exc})") from None
+    ids = [t.trial_id for t in plan(design)]
+    missing = [tid for tid in ids if not trial_complete(out / "trials" / tid)]
+    return missing, len(ids)
+
+
 def _done_trials(out: Path) -> list[tuple[str, str, Path]]:
     """(trial_id, subject_id, folder) of every complete trial, sorted by id."""
     trials = out / "trials"
     try:
         meta = load_campaign(out).get("trials", {})
-    except CampaignError:
+    except (CampaignError, AttributeError):
         meta = {}
     found = []
     if trials.is_dir():
         for p in sorted(trials.iterdir()):
             if p.name.startswith(".") or not trial_complete(p):
                 continue
-            sid = meta.get(p.name, {}).get("subject_id")
+            entry = meta.get(p.name) if isinstance(meta, dict) else None
+            sid = entry.get("subject_id") if isinstance(entry, dict) else None
             if sid is None:
-                sid = json.loads((p / "summary.json").read_text())["subject"]["id"]
+                sid = read_summary(p)["subject"]["id"]
             found.append((p.name, str(sid), p))
     return found
 
@@ -224,9 +389,8 @@ def build_results(out: str | Path) -> list[Path]:
     out = Path(out)
     rows, decs = [], []
     for tid, sid, folder in _done_trials(out):
-        summary = json.loads((folder / "summary.json").read_text())
-        tsp = folder / "timeseries.parquet"
-        ts = pd.read_parquet(tsp) if tsp.exists() else None
+        summary = read_summary(folder)
+        ts = read_timeseries(folder)
         rows += trial_rows(tid, summary, ts, sid)
         decs += decision_rows(tid, summary, sid)
     if not rows:

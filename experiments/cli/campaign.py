@@ -23,12 +23,16 @@ def add_demo_parser(sub) -> None:
     p.add_argument("--perception", choices=PERCEPTION_MODES, default="vision")
     p.add_argument("--no-video", action="store_true", help="skip the trial video")
     p.add_argument("--resume", action="store_true", help="finish an interrupted demo")
+    p.add_argument(
+        "--overwrite", action="store_true", help="start again in --out if exolift wrote it earlier"
+    )
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args) -> int:
     from exolift.experiments.demo import run_demo
 
+    _check_counts(args, ("subjects", "rounds", "workers"))
     info = run_demo(
         args.out,
         subjects=args.subjects,
@@ -37,6 +41,7 @@ def _run_demo(args) -> int:
         perception=args.perception,
         video=not args.no_video,
         resume=args.resume,
+        overwrite=args.overwrite,
     )
     tr = info["trials"]
     print(
@@ -132,7 +137,12 @@ def add_campaign_parser(sub) -> None:
         action="store_true",
         help="stop after results.parquet (no analysis or report)",
     )
-    p.add_argument("--out", type=Path, required=True, help="campaign folder")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start again in --out if exolift wrote it earlier (without --resume)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="campaign folder (new, or see above)")
     p.set_defaults(func=_run_campaign)
 
 
@@ -159,9 +169,18 @@ def _run_campaign(args) -> int:
         from exolift.experiments.campaign.backends import BackendError
 
         raise BackendError(f"--workers must be at least 1, got {workers}")
+    _check_counts(args, ("workers",))
+    from exolift.experiments.campaign.state import check_campaign_out
+
+    check_campaign_out(args.out, resume=args.resume, overwrite=args.overwrite)  # before Ray starts
     with make_backend(args.backend, workers, ray_address=args.ray_address) as backend:
         res = run_campaign(
-            args.out, design, backend, resume=args.resume, analyse=not args.no_report
+            args.out,
+            design,
+            backend,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            analyse=not args.no_report,
         )
     if args.no_report and res.done + res.skipped > 0:
         try:
@@ -172,6 +191,8 @@ def _run_campaign(args) -> int:
         f"campaign {args.protocol} in {args.out}: {res.done} run, {res.skipped} already done, "
         f"{res.failed} failed of {res.total} trials in {res.wall_s:.0f} s"
     )
+    for tid, why in sorted(res.redone_invalid.items()):
+        print(f"  redone {tid}: its folder did not validate: {why}", file=sys.stderr)
     for tid, err in sorted(res.failures.items()):
         print(f"  failed {tid}: {err}", file=sys.stderr)
     if res.analysis_error:
@@ -185,6 +206,20 @@ def _run_campaign(args) -> int:
             file=sys.stderr,
         )
     return 0 if res.ok else 1
+
+
+def _check_counts(args, names) -> None:
+    """``--subjects``, ``--rounds``, ``--workers``: whole numbers >= 1 (None: the default)."""
+    from exolift.experiments.campaign.design import CampaignInputError
+    from exolift.validate import number
+
+    limits = {"subjects": 1000, "rounds": 100, "workers": 1024}
+    for name in names:
+        value = getattr(args, name)
+        if value is not None:
+            flag = "--" + name.replace("_", "-")
+            number(flag, value, integer=True, ge=1, error=CampaignInputError)
+            number(flag, value, integer=True, le=limits[name], error=CampaignInputError)
 
 
 def add_report_parser(sub) -> None:
@@ -201,15 +236,34 @@ def add_report_parser(sub) -> None:
         action="store_true",
         help="rebuild results.parquet from the trial folders even if it exists",
     )
+    p.add_argument(
+        "--allow-incomplete",
+        action="store_true",
+        help="report on the finished trials even if some of the campaign's trials are not done",
+    )
     p.set_defaults(func=_run_report)
 
 
 def _run_report(args) -> int:
     from exolift.experiments.campaign.design import CampaignError
-    from exolift.experiments.campaign.tables import build_and_analyse
+    from exolift.experiments.campaign.tables import build_and_analyse, missing_trials
 
     if not args.dir.is_dir():
         raise CampaignError(f"{args.dir} is not a folder; pass a campaign folder")
+    missing, total = missing_trials(args.dir)
+    if missing:
+        shown = ", ".join(missing[:10]) + (
+            f" and {len(missing) - 10} more" if len(missing) > 10 else ""
+        )
+        if not args.allow_incomplete:
+            raise CampaignError(
+                f"{args.dir}: {len(missing)} of {total} trials are not done ({shown}); finish "
+                "them with exolift campaign ... --resume, or pass --allow-incomplete"
+            )
+        print(
+            f"exolift: warning: reporting without {len(missing)} of {total} trials ({shown})",
+            file=sys.stderr,
+        )
     files = build_and_analyse(args.dir, rebuild=args.rebuild)
     print(f"wrote {len(files)} files in {args.dir}; report: {args.dir / 'report.md'}")
     return 0

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
-from exolift.experiments.cli import bench, campaign, model, perception, trial
+from exolift.experiments.cli import bench, campaign, export, model, perception, safety, trial
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_parser(sub)
     campaign.add_campaign_parser(sub)
     campaign.add_report_parser(sub)
+    safety.add_parser(sub)
+    export.add_parser(sub)
     return parser
 
 
@@ -32,12 +35,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from exolift.errors import ExoliftError
+    from exolift.io import termination_raises
 
     try:
-        return args.func(args)
+        with termination_raises():
+            return args.func(args)
     except ExoliftError as exc:
         print(f"exolift: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: unfinished outputs are removed
+        signum = getattr(exc, "signum", signal.SIGINT)
+        why = str(exc) or "interrupted"
+        print(f"exolift: {why}; unfinished outputs removed", file=sys.stderr)
+        return 128 + int(signum)
 
 
 if __name__ == "__main__":

@@ -31,9 +31,7 @@ def _positive(kind):
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if value < 0:
-            raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-        return value
+        return value  # the range is checked in the handler (one line, exit 2)
 
     return parse
 
@@ -53,7 +51,10 @@ def add_parser(subparsers) -> None:
         help="render labelled images (train + held-out test split)",
         description="Render labelled hip-camera images with exact boxes.",
     )
-    d.add_argument("--out", type=Path, required=True, help="output folder (replaced atomically)")
+    d.add_argument(
+        "--out", type=Path, required=True, help="output folder (new, or see --overwrite)"
+    )
+    _add_overwrite(d)
     d.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
     d.add_argument("--n-train", type=_positive(int), default=1600, help="training views (1600)")
     d.add_argument("--n-test", type=_positive(int), default=500, help="held-out views (500)")
@@ -100,7 +101,10 @@ def add_parser(subparsers) -> None:
         required=True,
         help="folder(s) from `perception dataset` (several are concatenated)",
     )
-    t.add_argument("--out", type=Path, required=True, help="weights folder (replaced atomically)")
+    t.add_argument(
+        "--out", type=Path, required=True, help="weights folder (new, or see --overwrite)"
+    )
+    _add_overwrite(t)
     t.add_argument(
         "--detector-from",
         type=Path,
@@ -112,7 +116,8 @@ def add_parser(subparsers) -> None:
         "--feature-cache",
         type=Path,
         default=None,
-        help="file caching the frozen backbone's crop features between runs",
+        help="file caching the frozen backbone's crop features between runs (numpy arrays "
+        "only, read without pickle; a cache in another format is ignored and rewritten)",
     )
     t.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     t.add_argument("--det-epochs", type=_positive(int), default=30, help="detector epochs (30)")
@@ -145,10 +150,39 @@ def add_parser(subparsers) -> None:
     )
     e.add_argument("--weights", type=Path, default=None, help="weights (default: shipped)")
     e.add_argument("--out", type=Path, required=True, help="output folder with metrics.json")
+    _add_overwrite(e)
     e.add_argument(
         "--seed", type=int, default=0, help="seed (recorded; evaluation is deterministic)"
     )
     e.set_defaults(func=_run_eval)
+
+
+def _add_overwrite(p) -> None:
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace --out if exolift wrote it earlier"
+    )
+
+
+def _check_out(args, size_bytes: int) -> None:
+    """Refuse an --out exolift may not write, before any work (exolift.io.check_output)."""
+    from exolift.io import check_output
+
+    check_output(args.out, overwrite=args.overwrite, size_bytes=size_bytes)
+
+
+def _number(flag: str, value, **kw):
+    from exolift.validate import number
+
+    return number(flag, value, error=PerceptionCliError, **kw)
+
+
+def _check_flags(args, *, at_least_1: tuple[str, ...], at_least_0: tuple[str, ...]) -> None:
+    """Counts and seeds: whole numbers in range, before any work (one line, exit 2)."""
+    for names, lo in ((at_least_1, 1), (at_least_0, 0)):
+        for name in names:
+            flag = "--" + name.replace("_", "-")
+            value = _number(flag, getattr(args, name), integer=True, ge=lo)
+            _number(flag, value, integer=True, le=2**63 - 1 if name == "seed" else 10**7)
 
 
 def _bar(total: int, desc: str):
@@ -163,6 +197,16 @@ def _run_dataset(args) -> int:
 
     if args.views_per_scene < 1 or args.workers < 1:
         raise PerceptionCliError("--views-per-scene and --workers must be >= 1")
+    _check_flags(
+        args,
+        at_least_1=("n_train", "n_test", "views_per_scene", "workers"),
+        at_least_0=("seed", "n_train_close", "n_test_close", "crop_jitter"),
+    )
+    lo, hi = (_number("--close-range", v, gt=0.0, le=20.0) for v in args.close_range)
+    if lo >= hi:
+        raise PerceptionCliError(
+            f"--close-range MIN MAX must have MIN < MAX, got {lo:g} {hi:g}; pass e.g. 1.2 2.3"
+        )
     cfg = DatasetConfig(
         n_train=args.n_train,
         n_test=args.n_test,
@@ -174,7 +218,8 @@ def _run_dataset(args) -> int:
         seed=args.seed,
     )
     total = args.n_train + args.n_test + args.n_train_close + args.n_test_close
-    with _bar(total, "rendering") as bar, atomic_dir(args.out) as tmp:
+    _check_out(args, total * 100_000)
+    with _bar(total, "rendering") as bar, atomic_dir(args.out, overwrite=args.overwrite) as tmp:
         info = generate(cfg, tmp, workers=args.workers, progress=bar.update)
     for split, s in info["splits"].items():
         print(
@@ -191,6 +236,10 @@ def _run_train(args) -> int:
     from exolift.io import atomic_dir
     from exolift.perception import train as tr
 
+    _check_flags(
+        args, at_least_1=("det_epochs", "cls_epochs"), at_least_0=("seed", "scratch_epochs")
+    )
+    _check_out(args, 50_000_000)
     torch.manual_seed(args.seed)
     train, test = tr.load_data(args.data)
     n = len(train["rgb"])
@@ -199,10 +248,16 @@ def _run_train(args) -> int:
         src = Path(args.detector_from)
         if not (src / "detector_head.pt").is_file():
             raise PerceptionCliError(f"{src / 'detector_head.pt'} not found (--detector-from)")
+        from exolift.perception.models import verify_weights
+
+        verify_weights(src / "detector_head.pt")  # never re-bless a tampered detector
         kept = {"bytes": (src / "detector_head.pt").read_bytes(), "metrics": None}
         if (src / "metrics.json").is_file():
             kept["metrics"] = json.loads((src / "metrics.json").read_text()).get("detector")
-    with _bar(2 * n + 6 * len(train["crops"]), "training") as bar, atomic_dir(args.out) as tmp:
+    with (
+        _bar(2 * n + 6 * len(train["crops"]), "training") as bar,
+        atomic_dir(args.out, overwrite=args.overwrite) as tmp,
+    ):
         if kept is None:
             det_head, det_metrics = tr.train_detector(
                 train, seed=args.seed, epochs=args.det_epochs, progress=bar.update
@@ -263,10 +318,12 @@ def _run_eval(args) -> int:
     from exolift.perception.classifier import HEADS, crops_to_input
     from exolift.perception.models import load_models
 
+    _check_flags(args, at_least_1=(), at_least_0=("seed",))
+    _check_out(args, 1_000_000)
     torch.manual_seed(args.seed)
     test = tr.concat_splits([ds.load(d, "test") for d in args.data])
     out = {"seed": args.seed, "weights": str(args.weights or "shipped"), "classifiers": {}}
-    with atomic_dir(args.out) as tmp:
+    with atomic_dir(args.out, overwrite=args.overwrite) as tmp:
         for head in HEADS:
             det, cls = load_models(args.weights, head=head)
             if "detector" not in out:

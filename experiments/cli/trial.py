@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from exolift.vocabulary import CONDITIONS, PERCEPTION_MODES, PROTOCOLS
@@ -45,9 +46,19 @@ def add_parser(sub) -> None:
         help="dob, velocity_term, payload_gain or sea (repeatable)",
     )
     p.add_argument("--config", type=Path, default=None, help="TOML file of further settings")
+    p.add_argument(
+        "--motion",
+        type=Path,
+        default=None,
+        metavar="FILE.mot",
+        help="drive the human with a recorded OpenSim motion (see docs/opensim.md)",
+    )
     p.add_argument("--video", action="store_true", help="also render video.mp4")
     p.add_argument("--rerun", action="store_true", help="also write trial.rrd")
-    p.add_argument("--out", type=Path, required=True, help="trial folder (replaced atomically)")
+    p.add_argument("--out", type=Path, required=True, help="trial folder (new, or see --overwrite)")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace --out if exolift wrote it earlier"
+    )
     p.set_defaults(func=_run_trial)
 
 
@@ -61,6 +72,7 @@ def _run_trial(args) -> int:
     from exolift.experiments.trial.run import run_trial
     from exolift.experiments.trial.spec import TrialError, TrialSpec
 
+    _check_flags(args)
     config = load_config(args.config) if args.config else TrialConfig()
     opts = config.options
     changes = {}
@@ -95,10 +107,16 @@ def _run_trial(args) -> int:
         subject=subject,
         seed=args.seed,
         **config.spec,
+        **({"motion_file": str(args.motion)} if getattr(args, "motion", None) else {}),
     )
+    if spec.motion_file:  # a bad motion file fails here, before any simulation
+        from exolift.sim.recorded import reference_from_mot
+
+        reference_from_mot(spec.motion_file)
+    _check_outputs_at_door(args, opts, spec)
     with Progress(f"trial {args.protocol}/{args.condition}") as bar:
         run = run_trial(spec, opts, progress=bar.update)
-    files = write_trial(args.out, run, extra_files=_extras(opts))
+    files = write_trial(args.out, run, extra_files=_extras(opts), overwrite=args.overwrite)
     m = run["summary"]["metrics"]
     print(
         f"wrote {', '.join(f.name for f in files)} to {args.out}: "
@@ -107,6 +125,63 @@ def _run_trial(args) -> int:
         f"{run['summary']['realtime_factor']:.1f}x real time"
     )
     return 0
+
+
+def _check_outputs_at_door(args, opts, spec) -> None:
+    """Every check that could fail after the simulation, run before it: the output folder
+    (new or ``--overwrite``, writable, free space) and the video's fps, size and encoder."""
+    from exolift.io import check_output
+
+    minutes = max(1.0, _duration_s(spec) / 60.0)
+    size = int(minutes * TRIAL_BYTES_PER_MIN)
+    if opts.video:
+        from exolift.experiments.media.video import VideoError, _check_size
+
+        fps = opts.video_fps
+        if not (isinstance(fps, int | float) and math.isfinite(fps) and 1 <= fps <= 240):
+            raise VideoError(f"video fps must lie in [1, 240], got {fps!r}")
+        w, h = _check_size(opts.video_size)
+        try:
+            import imageio_ffmpeg
+
+            imageio_ffmpeg.get_ffmpeg_exe()
+        except Exception as exc:  # noqa: BLE001 - missing package or binary
+            msg = f"--video needs ffmpeg with libx264 (imageio-ffmpeg): {exc}"
+            raise VideoError(msg) from None
+        size += int(minutes * 60 * fps * w * h * VIDEO_BYTES_PER_PIXEL)
+    if opts.rerun:
+        size += int(minutes * TRIAL_BYTES_PER_MIN)
+    check_output(args.out, overwrite=args.overwrite, size_bytes=size)
+
+
+#: Rough sizes for the free-space check: a trial folder per simulated minute, and video
+#: bytes per pixel per frame (h264 at exolift's quality).
+TRIAL_BYTES_PER_MIN = 5_000_000
+VIDEO_BYTES_PER_PIXEL = 0.05
+
+
+def _duration_s(spec) -> float:
+    for obj in (spec, getattr(spec, "motion", None)):
+        for name in ("duration_s", "total_s"):
+            v = getattr(obj, name, None)
+            if isinstance(v, int | float) and math.isfinite(v) and v > 0:
+                return float(v)
+    return 60.0
+
+
+def _check_flags(args) -> None:
+    """The numeric flags, before anything is read or run (one line each, exit 2)."""
+    from exolift.experiments.trial.spec import MAX_SEED, TrialInputError
+    from exolift.validate import choice, number
+    from exolift.vocabulary import PAYLOADS_KG
+
+    for flag, value in (("--seed", args.seed), ("--cohort-seed", args.cohort_seed)):
+        number(flag, value, integer=True, ge=0, error=TrialInputError)
+        number(flag, value, integer=True, le=MAX_SEED, why="a random seed", error=TrialInputError)
+    if args.subject is not None:
+        number("--subject", args.subject, integer=True, ge=0, error=TrialInputError)
+    if args.protocol == "baseline":
+        choice("--payload-kg", args.payload_kg, PAYLOADS_KG, what="box", error=TrialInputError)
 
 
 def _extras(opts):

@@ -42,7 +42,7 @@ from exolift.experiments.media.video import (
     trial_payload,
 )
 
-__all__ = ["EXO_COLUMNS", "write_rrd"]
+__all__ = ["EXO_COLUMNS", "blueprint", "write_rrd"]
 
 #: Time-series columns logged under ``exo/`` (the rest of the numeric ones go under ``human/``
 #: or ``muscles/``).
@@ -66,6 +66,55 @@ def entity_for_column(col: str) -> str:
     if col in EXO_COLUMNS:
         return f"exo/{col}"
     return f"human/{col}"
+
+
+#: Muscles of the back (erector spinae longissimus / iliocostalis, multifidus): the rest of
+#: the EMG columns are the legs' and the abdominals'.
+BACK_PREFIXES = ("esl", "esi", "mf")
+
+
+def blueprint(columns):
+    """The viewer's layout for a trial: what a person looks at first.
+
+    Left the 3D scene (bodies, the hip cameras' frusta); right the hip camera with its
+    detections, then the torque commanded by the law, the reference after the safety layer
+    and what the device delivered, back vs leg EMG, and the lift phase; the event log below.
+    """
+    import rerun.blueprint as rrb
+
+    cols = list(columns)
+    emg = [c for c in cols if c.startswith("emg_")]
+    back = [entity_for_column(c) for c in emg if c[4:].startswith(BACK_PREFIXES)]
+    legs = [entity_for_column(c) for c in emg if not c[4:].startswith(BACK_PREFIXES)]
+    torque = [
+        entity_for_column(c)
+        for c in ("tau_cmd_nm", "tau_adj_nm", "tau_spring_nm", "exo_hip_torque_nm")
+        if c in cols
+    ]
+    series = [
+        rrb.TimeSeriesView(name="Assistance torque (Nm): commanded vs delivered", contents=torque),
+        rrb.TimeSeriesView(name="Back EMG (fraction of MVC)", contents=back),
+        rrb.TimeSeriesView(name="Leg and trunk-flexor EMG (fraction of MVC)", contents=legs),
+    ]
+    if "lift_phase" in cols:
+        series.append(
+            rrb.TimeSeriesView(name="Lift phase", contents=[entity_for_column("lift_phase")])
+        )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="Scene", origin="world"),
+                rrb.TextLogView(name="Events", origin="events"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(
+                rrb.Spatial2DView(name="Hip camera", origin="world/hip_rgb"),
+                *series,
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
 
 
 def body_entity(name: str) -> str:
@@ -226,7 +275,7 @@ def record_payload(payload: dict) -> dict:
     from exolift.perception.hipview import HipView, set_state
 
     rec = rr.RecordingStream("exolift")
-    rec.save(payload["path"])
+    rec.save(payload["path"], default_blueprint=blueprint(payload["scalars"]))
     rec.send_property("trial", rr.AnyValues(label=payload["label"]))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     _log_geometry(rec, rr, mujoco, model)

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from exolift.errors import ExoliftError
+from exolift.perception.selection import CONFIDENCE_THRESHOLD
 from exolift.vocabulary import NO_CLASS, PAYLOAD_CLASSES, payload_class_name
 
 if TYPE_CHECKING:
@@ -340,32 +341,60 @@ def render_payload(payload: dict) -> dict:
     }
 
 
+SELECTED_COLOR = (255, 230, 0)
+SEEN_COLOR = (0, 200, 255)
+
+
+def inset_annotations(
+    det: HipDetections | None, decision: dict | None, *, threshold: float = CONFIDENCE_THRESHOLD
+) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int], int, str]]:
+    """What the inset draws: ``(box, colour, thickness, label)`` per detection shown.
+
+    Only detections at or above the pipeline's confidence ``threshold`` are shown (ground-truth
+    boxes always); the decision in force is drawn once, on the selected detection when that
+    is the decided box, else on the best-scoring detection of the decided box, with its class
+    and the true class (or "abstained"); the selected box is labelled with its distance;
+    every other box is a thin outline without a label, so labels never pile up.
+    """
+    if det is None:
+        return []
+    n = len(det.boxes)
+    names = [det.names[i] if i < len(det.names) else None for i in range(n)]
+    shown = [i for i in range(n) if det.source != "detector" or det.scores[i] >= threshold]
+    dec_box = decision["box"] if decision else None
+    decided = None
+    if dec_box is not None:
+        cands = [i for i in shown if names[i] == dec_box]
+        if det.selected in cands:
+            decided = det.selected
+        elif cands:
+            decided = max(cands, key=lambda i: det.scores[i])
+    out = []
+    for i in shown:
+        box = tuple(int(round(v)) for v in det.boxes[i])
+        if i == decided:
+            if decision.get("abstained"):
+                color, text = SELECTED_COLOR, "abstained"
+            else:
+                k = decision["predicted_class"]
+                color = CLASS_COLORS[k]
+                text = f"{CLASS_NAMES[k]} (true {CLASS_NAMES[decision['true_class']]})"
+            out.append((box, color, 3, text))
+        elif i == det.selected:
+            text = f"selected {det.distance_m[i]:.1f} m" + (" TRIGGER" if det.trigger else "")
+            out.append((box, SELECTED_COLOR, 2, text))
+        else:
+            out.append((box, SEEN_COLOR, 1, ""))
+    return out
+
+
 def draw_inset(rgb: np.ndarray, det: HipDetections | None, decision: dict | None) -> np.ndarray:
-    """The hip frame with its boxes: all seen (thin), selected (yellow), decided (class colour)."""
+    """The hip frame with the boxes of :func:`inset_annotations` drawn on it."""
     import cv2
 
     img = np.ascontiguousarray(rgb).copy()
-    if det is None:
-        return img
     font = cv2.FONT_HERSHEY_SIMPLEX
-    dec_box = decision["box"] if decision else None
-    for i, b in enumerate(det.boxes):
-        x0, y0, x1, y1 = (int(round(v)) for v in b)
-        name = det.names[i] if i < len(det.names) else None
-        decided = dec_box is not None and name == dec_box
-        if decided:
-            color, thick = CLASS_COLORS[decision["predicted_class"]], 3
-            text = (
-                f"{CLASS_NAMES[decision['predicted_class']]}"
-                f" (true {CLASS_NAMES[decision['true_class']]})"
-            )
-        elif i == det.selected:
-            color, thick = (255, 230, 0), 2
-            d = det.distance_m[i]
-            text = f"selected {d:.1f} m" + (" TRIGGER" if det.trigger else "")
-        else:
-            color, thick = (0, 200, 255), 1
-            text = f"{det.scores[i]:.2f}" if det.source == "detector" else ""
+    for (x0, y0, x1, y1), color, thick, text in inset_annotations(det, decision):
         cv2.rectangle(img, (x0, y0), (x1, y1), color, thick)
         if text:
             ty = y0 - 4 if y0 > 14 else y1 + 12

@@ -12,12 +12,14 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from exolift.controllers.cascade import CONTRACT_COLUMNS, ExoController
+from exolift.controllers.cascade import CONTRACT_COLUMNS, SAFETY_COLUMNS, ExoController
+from exolift.controllers.faults import FaultInjector
 from exolift.controllers.imu import ImuConfig
 from exolift.controllers.law import (
     PayloadGains,
     policy_for_condition,
 )
+from exolift.controllers.safety import REACTIONS, FaultLog, SafetyLimits, TorqueLimiter, Watchdog
 from exolift.experiments.trial.calibration import calibrate_subject
 from exolift.experiments.trial.options import TrialOptions
 from exolift.experiments.trial.spec import TrialSpec
@@ -60,41 +62,73 @@ class PrescribedHipTorque(ExoDrive):
     """Ideal hip torque sources driven by a prescribed profile of the true trunk flexion.
 
     ``tau = peak_nm * clip(sin(theta_trunk), 0, 1)`` split evenly over both hips (extension),
-    applied exactly between the exoskeleton's frame and thigh links (no SEA).
+    applied exactly between the exoskeleton's frame and thigh links (no SEA), through the
+    same safety layer as the cascade (torque and torque-rate limits, the watchdog, the
+    over-torque monitor on the torque delivered), so no profile exceeds the device's limits.
     """
 
-    def __init__(self, peak_nm: float = 20.0) -> None:
+    columns = SAFETY_COLUMNS
+
+    def __init__(self, peak_nm: float = 20.0, limits: SafetyLimits | None = None) -> None:
         self.peak_nm = peak_nm
-        self._tau = 0.0
+        self.limits = limits or SafetyLimits()
+        self._log = FaultLog()
+        self._tau = self._ref = 0.0
+        self._scale = 1.0
 
     def bind(self, model, data, trial) -> None:
         super().bind(model, data, trial)
         self.act = [model.actuator(EXO_PREFIX + f"ideal_hip_{s}").id for s in ("l", "r")]
+        self._log.reset()
+        self.limiter = TorqueLimiter(self.limits, self._log, float(model.opt.timestep))
+        self.watchdog = Watchdog(self.limits, self._log)
+        self._tau = self._ref = 0.0
+        self._scale = 1.0
 
     def control(self, t: float) -> None:
         theta = self.trial.trunk_flexion()
         self._tau = self.peak_nm * min(max(math.sin(theta), 0.0), 1.0)
+        self._ref = self.limiter(t, self._scale * self._tau)
+        over = abs(self._ref) > 1.1 * self.limits.max_torque_nm
+        if over:  # cannot happen behind the limiter; kept as the cascade's monitor
+            self._log.detect(t, "over_torque", REACTIONS["over_torque"])
+            self._ref = 0.0
         for a in self.act:
-            self.data.ctrl[a] = 0.5 * self._tau
+            self.data.ctrl[a] = 0.5 * self._ref
 
     def log(self) -> dict[str, float]:
-        return {"tau_adj_nm": self._tau}
+        return {
+            "tau_adj_nm": self._ref,
+            "tau_ref_limited_nm": self._ref,
+            "watchdog_scale": self._scale,
+        }
 
     def parameters(self) -> dict:
-        return {"drive": "prescribed", "peak_nm": self.peak_nm, "ablations": ["sea"]}
+        return {
+            "drive": "prescribed",
+            "peak_nm": self.peak_nm,
+            "ablations": ["sea"],
+            "safety": self.limits.as_dict(),
+        }
+
+    def faults(self) -> list[dict]:
+        return list(self._log.faults)
 
 
 class ControllerDrive(ExoDrive):
     """The controller cascade driving the SEA (or the ideal source with ``--ablate sea``),
     fed the payload class by a perception source (adaptive) or by none (static levels)."""
 
-    columns = CONTRACT_COLUMNS
+    columns = CONTRACT_COLUMNS + SAFETY_COLUMNS
 
     def __init__(self, controller: ExoController, perception=None) -> None:
         self.ctl = controller
         self.perception = perception
         self._class = -1
         self._after_release = False
+        self._perc_active: set[str] = set()
+        if perception is not None and controller.injector is not None:
+            perception.injector = controller.injector
 
     def bind(self, model, data, trial) -> None:
         super().bind(model, data, trial)
@@ -116,10 +150,23 @@ class ControllerDrive(ExoDrive):
                 target_box=None if target is None else f"box_{target}",
                 box_released=self._after_release,
             )
+            if self.ctl.injector is not None:
+                k = self._perception_monitors(t, k)
             if k != self._class:
                 self._class = k
                 self.ctl.set_payload_class(k)
         self.ctl.step_mujoco(self.model, self.data)
+
+    def _perception_monitors(self, t: float, k: int) -> int:
+        """Frame and link health of the perception: on a problem, the safe fallback level."""
+        fired = self.perception.health(t)
+        log = self.ctl.fault_log
+        for m in fired - self._perc_active:
+            log.detect(t, m, REACTIONS[m], None, self.ctl._fault_start(t))
+        for m in self._perc_active - fired:
+            log.clear(t, f"detect:{m}")
+        self._perc_active = fired
+        return -1 if fired else k
 
     def payload_class_est(self) -> int:
         return self._class
@@ -137,13 +184,16 @@ class ControllerDrive(ExoDrive):
             "motor_current_a": c.motor_current,
             "dob_estimate_nm": c.dob_estimate,
             "tau_ref_nm": c.tau_ref,
+            "tau_ref_limited_nm": c.tau_ref,
+            "watchdog_scale": c.scale,
         }
 
     def parameters(self) -> dict:
         return self.ctl.parameters()
 
     def faults(self) -> list[dict]:
-        return list(self.ctl.faults)
+        inj = self.ctl.injector
+        return (inj.records() if inj is not None else []) + list(self.ctl.faults)
 
 
 def make_drive(spec: TrialSpec, opts: TrialOptions):
@@ -152,6 +202,9 @@ def make_drive(spec: TrialSpec, opts: TrialOptions):
         return None, None
     if opts.drive == "prescribed":
         return PrescribedHipTorque(opts.prescribed_peak_nm), None
+    faults = (
+        FaultInjector(opts.faults, np.random.default_rng([spec.seed, 6])) if opts.faults else None
+    )
     # a subject is calibrated once: its targets and lifts depend on the subject, not the trial
     calib = calibrate_subject(
         spec.subject, opts.law, motion_seed=spec.motion_seed, protocol=spec.protocol
@@ -167,5 +220,6 @@ def make_drive(spec: TrialSpec, opts: TrialOptions):
         seed=int(np.random.default_rng([spec.seed, 4]).integers(2**31)),
         payload_gains=gains,
         policy=policy,
+        faults=faults,
     )
     return ctl, calib

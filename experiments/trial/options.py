@@ -10,9 +10,11 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from exolift.controllers.faults import FaultSpec, parse_faults
-from exolift.controllers.law import LawParams
-from exolift.experiments.trial.spec import TrialError
-from exolift.sim.motion import MotionParams
+from exolift.controllers.law import _LAW_RULES, LawParams
+from exolift.errors import ExoliftError
+from exolift.experiments.trial.spec import _SPEC_RULES, TrialError, TrialInputError, TrialSpec
+from exolift.sim.motion import _MOTION_RULES, MotionParams
+from exolift.validate import boolean, check_fields, choice, number, shown, string_list
 from exolift.vocabulary import ABLATIONS, PERCEPTION_MODES
 
 #: Muscles the paper measured (the contract's minimum).
@@ -51,15 +53,92 @@ class TrialOptions:
     video_size: tuple[int, int] = (640, 480)
 
     def __post_init__(self) -> None:
-        if self.perception not in PERCEPTION_MODES:
-            raise TrialError(
-                f"unknown perception {self.perception!r}; use one of {', '.join(PERCEPTION_MODES)}"
+        check_fields(self, _OPTION_RULES)
+
+
+def _num(**kw):
+    return lambda key, value: number(key, value, error=TrialInputError, **kw)
+
+
+def _confusion(key, value):
+    """A 3x3 row-stochastic matrix (rows: true light/medium/heavy) as a tuple of tuples."""
+    ok = isinstance(value, list | tuple) and len(value) == 3
+    ok = ok and all(isinstance(r, list | tuple) and len(r) == 3 for r in value)
+    if not ok:
+        raise TrialInputError(
+            f"{key} must be 3 rows of 3 numbers, got {shown(value)}; pass a 3x3 matrix"
+        )
+    rows = tuple(
+        tuple(
+            number(f"{key}[{i}][{j}]", v, ge=0.0, le=1.0, error=TrialInputError)
+            for j, v in enumerate(r)
+        )
+        for i, r in enumerate(value)
+    )
+    for i, r in enumerate(rows):
+        if abs(sum(r) - 1.0) > 1e-6:
+            raise TrialInputError(
+                f"{key} row {i} sums to {sum(r):g}, not 1; make each row a probability "
+                "distribution over light, medium, heavy"
             )
-        bad = [a for a in self.ablations if a not in ABLATIONS]
-        if bad:
-            raise TrialError(f"unknown ablation {bad[0]!r}; use any of {', '.join(ABLATIONS)}")
-        if self.drive not in ("controller", "prescribed"):
-            raise TrialError(f"unknown drive {self.drive!r}; use controller or prescribed")
+    return rows
+
+
+def _video_size(key, value):
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise TrialInputError(
+            f"{key} must be [width, height] in pixels, got {shown(value)}; pass e.g. [640, 480]"
+        )
+    w = number(f"{key} width", value[0], integer=True, ge=64, le=1280, error=TrialInputError)
+    h = number(f"{key} height", value[1], integer=True, ge=48, le=960, error=TrialInputError)
+    if w % 2 or h % 2:
+        raise TrialInputError(f"{key} must be even sizes, got {w}x{h}; pass e.g. [640, 480]")
+    return (w, h)
+
+
+def _law(key, value):
+    if not isinstance(value, LawParams):
+        raise TrialInputError(
+            f"{key} must be a LawParams, got {shown(value)}; set the gains in a [law] section"
+        )
+    return value
+
+
+def _faults(key, value):
+    if not isinstance(value, list | tuple) or not all(isinstance(f, FaultSpec) for f in value):
+        raise TrialInputError(
+            f"{key} must be FaultSpec entries, got {shown(value)}; "
+            "declare faults as [[faults]] tables"
+        )
+    return tuple(value)
+
+
+def _bool(key, value):
+    return boolean(key, value, error=TrialInputError)
+
+
+#: TrialOptions field -> check (type, finiteness, range; the reason for each upper bound).
+_OPTION_RULES = {
+    "perception": lambda k, v: choice(
+        k, v, PERCEPTION_MODES, what="perception", error=TrialInputError
+    ),
+    "perception_latency_s": _num(ge=0.0, le=5.0, why="s; a lift takes about 2 s"),
+    "perception_jitter_s": _num(ge=0.0, le=5.0, why="s; a lift takes about 2 s"),
+    "perception_dropout": _num(ge=0.0, le=1.0, why="a probability"),
+    "confusion_matrix": _confusion,
+    "ablations": lambda k, v: string_list(k, v, ABLATIONS, error=TrialInputError),
+    "drive": lambda k, v: choice(
+        k, v, ("controller", "prescribed"), what="drive", error=TrialInputError
+    ),
+    "prescribed_peak_nm": _num(ge=0.0, le=200.0, why="Nm, above the actuator's peak torque"),
+    "law": _law,
+    "imu_noise": _bool,
+    "faults": _faults,
+    "video": _bool,
+    "rerun": _bool,
+    "video_fps": _num(ge=1.0, le=240.0, why="frames per second the video writer takes"),
+    "video_size": _video_size,
+}
 
 
 #: Keys of the ``[trial]`` section that set :class:`TrialSpec` fields, not options.
@@ -94,6 +173,11 @@ def load_config(path: str | Path, base: TrialOptions | None = None) -> TrialConf
     changes: dict = {}
     spec: dict = {}
     for section, table in raw.items():
+        if section != "faults" and not isinstance(table, dict):
+            raise TrialError(
+                f"{path}: {section} = {shown(table)} is not a [{section}] table; "
+                "put its keys under a [section] header"
+            )
         if section == "motion":
             spec["motion"] = _replace_checked(MotionParams(), table, "motion", path)
         elif section == "faults":
@@ -110,17 +194,70 @@ def load_config(path: str | Path, base: TrialOptions | None = None) -> TrialConf
                 if section == "imu" and k == "noise":
                     key = "imu_noise"
                 if section == "trial" and key in SPEC_TRIAL_KEYS:
-                    spec[key] = v
+                    with _naming(path, section, k):
+                        spec[key] = _SPEC_KEY_RULES[key](key, v)
                     continue
-                if key not in known:
+                if key not in known or (section == "trial" and key in _NOT_IN_TRIAL):
                     raise TrialError(f"{path}: unknown key {k!r} in [{section}]")
-                changes[key] = tuple(v) if isinstance(v, list) else v
+                if section != "trial" and key not in _SECTION_KEYS[section]:
+                    raise TrialError(f"{path}: unknown key {k!r} in [{section}]")
+                with _naming(path, section, k):
+                    changes[key] = _OPTION_RULES[key](key, v)
         else:
             raise TrialError(
                 f"{path}: unknown section [{section}]; "
                 "use motion, law, imu, perception, trial or [[faults]]"
             )
-    return TrialConfig(options=replace(opts, **changes), spec=spec)
+    with _naming(path, "trial", None):
+        options = replace(opts, **changes)
+    if len(spec) > ("motion" in spec):
+        # the rates' consistency (physics step vs the log and human control rates)
+        with _naming(path, "trial", None):
+            TrialSpec(**{k: v for k, v in spec.items() if k != "motion"})
+    return TrialConfig(options=options, spec=spec)
+
+
+#: ``[perception]`` and ``[imu]`` keys (as TrialOptions fields); ``[trial]`` takes the others.
+_SECTION_KEYS = {
+    "perception": (
+        "perception",
+        "perception_latency_s",
+        "perception_jitter_s",
+        "perception_dropout",
+    ),
+    "imu": ("imu_noise",),
+}
+#: TrialOptions fields that a ``[trial]`` table cannot set (they have their own sections).
+_NOT_IN_TRIAL = ("law", "faults")
+
+
+_SPEC_KEY_RULES = {k: _SPEC_RULES[k] for k in SPEC_TRIAL_KEYS}
+
+
+class _naming:
+    """Re-raise an :class:`ExoliftError` with the file, ``[section]`` and key in front."""
+
+    def __init__(self, path: Path, section: str, key: str | None) -> None:
+        self.path, self.section, self.key = path, section, key
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, tp, exc, tb) -> bool:
+        if exc is None or not isinstance(exc, ExoliftError):
+            return False
+        msg = str(exc)
+        where = f"{self.path}: [{self.section}] "
+        if self.key is not None and not msg.startswith(self.key):
+            where += f"{self.key}: "
+        raise _same_kind(exc, where + msg) from exc
+
+
+def _same_kind(exc: ExoliftError, msg: str) -> ExoliftError:
+    try:
+        return type(exc)(msg)
+    except Exception:  # noqa: BLE001 - an error class with another signature
+        return TrialInputError(msg)
 
 
 def _replace_checked(obj, table: dict, section: str, path: Path):
@@ -130,4 +267,10 @@ def _replace_checked(obj, table: dict, section: str, path: Path):
             raise TrialError(
                 f"{path}: unknown key {k!r} in [{section}]; known: {', '.join(sorted(names))}"
             )
-    return replace(obj, **table)
+    rules = _LAW_RULES if isinstance(obj, LawParams) else _MOTION_RULES
+    for k, v in table.items():
+        if k in rules:
+            with _naming(path, section, k):
+                rules[k](k, v)
+    with _naming(path, section, None):
+        return replace(obj, **table)

@@ -27,16 +27,20 @@ def _jsonable(x):
     return x
 
 
-def write_trial(out: str | Path, run: dict, *, extra_files=None) -> list[Path]:
+def write_trial(
+    out: str | Path, run: dict, *, extra_files=None, overwrite: bool = False
+) -> list[Path]:
     """Write ``summary.json`` and ``timeseries.parquet`` (and extras) atomically into ``out``.
 
     The table's columns carry their declared dtypes, units and meanings (:mod:`.schema`).
+    ``out`` must be new, or a trial folder exolift wrote and ``overwrite`` (or one inside a
+    campaign folder): see :func:`exolift.io.atomic_dir`.
     """
     import pyarrow.parquet as pq
 
     table = arrow_table(run["timeseries"])
 
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, overwrite=overwrite, kind="trial") as tmp:
         (tmp / "summary.json").write_text(json.dumps(_jsonable(run["summary"]), indent=2))
         pq.write_table(table, tmp / "timeseries.parquet")
         if extra_files is not None:

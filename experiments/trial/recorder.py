@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 
 from exolift.experiments.trial.scenario import GRAVITY, MOMENT_JOINTS, Scenario
+from exolift.experiments.trial.schema import FOOT_SIDES, kinematics_columns
 from exolift.sim.motion import PHASES
 
 #: The trial's own log columns (the drive's columns follow, see :meth:`Recorder.log_tick`).
@@ -37,6 +39,35 @@ LOG_COLUMNS = (
     "cuff_force_r_n",
 )
 
+#: The full kinematics and kinetics (joint coordinates, pelvis pose, ground reactions, hand
+#: loads, box pose): see :func:`exolift.experiments.trial.schema.kinematics_columns`.
+KINEMATICS_COLUMNS = tuple(kinematics_columns())
+
+
+def euler_zyx(quat: np.ndarray) -> tuple[float, float, float]:
+    """Intrinsic z-y-x angles (yaw, pitch, roll; rad) of a unit quaternion (w, x, y, z):
+    ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    r = np.empty(9)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=float))
+    r = r.reshape(3, 3)
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+    roll = math.atan2(r[2, 1], r[2, 2])
+    return yaw, pitch, roll
+
+
+def cop_of(force: np.ndarray, moment: np.ndarray, *, min_fz: float = 1.0):
+    """Centre of pressure on the floor plane z = 0 and free moment (about the vertical there)
+    of a wrench given as a force and its moment about the world origin; (0, 0) and the moment's
+    z when the vertical force is below ``min_fz`` (N), as OpenSim's files have it."""
+    fx, fy, fz = force
+    if fz < min_fz:
+        return 0.0, 0.0, 0.0
+    cx = -moment[1] / fz
+    cy = moment[0] / fz
+    tz = moment[2] - (cx * fy - cy * fx)
+    return cx, cy, tz
+
 
 class Recorder:
     """The buffers of one run of ``n_log`` log ticks, and the residual's running sums.
@@ -50,7 +81,8 @@ class Recorder:
         self.scene = scene
         m = scene.model
         self.n_log = n_log
-        self.log = {k: np.zeros(n_log) for k in LOG_COLUMNS}
+        self.log = {k: np.zeros(n_log) for k in LOG_COLUMNS + KINEMATICS_COLUMNS}
+        self._kin_index()
         self.drive_cols: dict[str, np.ndarray] = {}
         self.tau_log = np.zeros((n_log, len(scene.joints)))
         self.qpos = np.zeros((n_log, m.nq))
@@ -62,6 +94,111 @@ class Recorder:
         self._res_n = 0
         self._track_sq = 0.0
         self._track_n = 0
+
+    def _kin_index(self) -> None:
+        s = self.scene
+        m = s.model
+        prefix = "human/"
+        self._feet = [m.body(prefix + f"foot_{side}").id for side in FOOT_SIDES]
+        self._foot_geoms = [
+            {g for g in range(m.ngeom) if m.geom_bodyid[g] == b} for b in self._feet
+        ]
+        self._q_cols = [f"q_{j}_rad" for j in s.joints]
+        self._jacp = np.zeros((3, m.nv))
+        self._jacr = np.zeros((3, m.nv))
+        self._f6 = np.zeros(6)
+        self._rv = slice(s.root_vadr, s.root_vadr + 6)
+        # each coupling: (column name, first row, rows, human site)
+        self._couplings = []
+        for eq, (_, r0) in zip(s.coupling_eq, s.coupling_force_rows, strict=True):
+            rows = 6 if m.eq_type[eq] == mujoco.mjtEq.mjEQ_WELD else 3
+            site = int(m.eq_obj1id[eq])
+            name = m.equality(eq).name.removeprefix("coupling_")  # belt, chest, cuff_l, ...
+            self._couplings.append((name, r0, rows, site))
+
+    def _log_kinematics(self, i: int, held) -> None:
+        """The kinematics at the log tick (the state before the step) and the kinetics of
+        the step (contacts and constraint forces of that state)."""
+        s = self.scene
+        m, d = s.model, s.data
+        log = self.log
+        q = self.qpos[i]
+        for col, a in zip(self._q_cols, s.j_qadr, strict=True):
+            log[col][i] = q[a]
+        r = s.root_qadr
+        for k, ax in enumerate("xyz"):
+            log[f"pelvis_t{ax}_m"][i] = q[r + k]
+        yaw, pitch, roll = euler_zyx(q[r + 3 : r + 7])
+        log["pelvis_rotation_rad"][i] = yaw
+        log["pelvis_tilt_rad"][i] = pitch
+        log["pelvis_list_rad"][i] = roll
+        # ground reaction per foot: the floor contacts' forces on the foot, and their moment
+        # about the world origin, reduced to a centre of pressure on z = 0 and a free moment
+        force = np.zeros((2, 3))
+        moment = np.zeros((2, 3))
+        floor = s.floor_geom
+        for c in range(d.ncon):
+            con = d.contact[c]
+            g1, g2 = int(con.geom1), int(con.geom2)
+            if floor not in (g1, g2):
+                continue
+            other = g2 if g1 == floor else g1
+            for k, geoms in enumerate(self._foot_geoms):
+                if other in geoms:
+                    mujoco.mj_contactForce(m, d, c, self._f6)
+                    f = con.frame.reshape(3, 3).T @ self._f6[:3]  # on geom2, world frame
+                    if other == g1:
+                        f = -f
+                    force[k] += f
+                    moment[k] += np.cross(con.pos, f)
+                    break
+        for k, side in enumerate(FOOT_SIDES):
+            cx, cy, tz = cop_of(force[k], moment[k])
+            for a, ax in enumerate("xyz"):
+                log[f"grf_{side}_{ax}_n"][i] = force[k, a]
+            log[f"cop_{side}_x_m"][i] = cx
+            log[f"cop_{side}_y_m"][i] = cy
+            log[f"cop_{side}_z_m"][i] = 0.0
+            log[f"free_moment_{side}_nm"][i] = tz
+        # the held box's load on each hand: its grasp weld's generalised force on the human,
+        # as the wrench at the grip point that gives it (the free root makes that unique)
+        for k, side in enumerate(FOOT_SIDES):
+            p = d.site_xpos[s.grip[k]]
+            for a, ax in enumerate("xyz"):
+                log[f"hand_point_{side}_{ax}_m"][i] = p[a]
+            w = np.zeros(6)
+            if held is not None:
+                r0 = s.coupling_rows + 6 * k
+                qf = s.rows_qfrc(r0, r0 + 6)
+                mujoco.mj_jac(m, d, self._jacp, self._jacr, p, s.hands[k])
+                jac = np.vstack([self._jacp[:, self._rv], self._jacr[:, self._rv]])
+                w = np.linalg.solve(jac.T, qf[self._rv])
+            for a, ax in enumerate("xyz"):
+                log[f"hand_force_{side}_{ax}_n"][i] = w[a]
+                log[f"hand_torque_{side}_{ax}_nm"][i] = w[3 + a]
+        # the exoskeleton's load on the human through each coupling, the same way
+        for name, r0, rows, site in self._couplings:
+            p = d.site_xpos[site]
+            qf = s.rows_qfrc(r0, r0 + rows)
+            mujoco.mj_jac(m, d, self._jacp, self._jacr, p, int(m.site_bodyid[site]))
+            jac = np.vstack([self._jacp[:, self._rv], self._jacr[:, self._rv]])
+            w = np.linalg.solve(jac.T, qf[self._rv])
+            for a, ax in enumerate("xyz"):
+                log[f"exo_{name}_force_{ax}_n"][i] = w[a]
+                log[f"exo_{name}_point_{ax}_m"][i] = p[a]
+                log[f"exo_{name}_torque_{ax}_nm"][i] = w[3 + a]
+        box = (
+            held
+            or s.reference.target_at(float(log["time_s"][i]))
+            or (s.placements[0].name if s.placements else None)
+        )
+        if box in s.box_qadr:
+            b = s.box_qadr[box]
+            for a, ax in enumerate("xyz"):
+                log[f"box_{ax}_m"][i] = q[b + a]
+            yaw, pitch, roll = euler_zyx(q[b + 3 : b + 7])
+            log["box_yaw_rad"][i], log["box_pitch_rad"][i] = yaw, pitch
+            log["box_roll_rad"][i] = roll
 
     @property
     def full(self) -> bool:
@@ -125,6 +262,7 @@ class Recorder:
             np.any(np.abs(d.ctrl[s.reserve]) >= s.reserve_lim - 1e-9)
         )
         log["payload_class_est"][i] = drive.payload_class_est()
+        self._log_kinematics(i, held)
         self.tau_log[i] = d.qfrc_actuator[s.j_vadr]
         for k, v in drive.log().items():
             if k not in drive_cols:

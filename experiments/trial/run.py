@@ -22,6 +22,7 @@ from exolift.experiments.trial.drives import (
 )
 from exolift.experiments.trial.engine import Trial, TrialResult
 from exolift.experiments.trial.options import TrialOptions
+from exolift.experiments.trial.recorder import KINEMATICS_COLUMNS
 from exolift.experiments.trial.schema import SCHEMA_VERSION, check_summary, check_timeseries
 from exolift.experiments.trial.spec import TrialSpec
 from exolift.provenance import provenance
@@ -111,6 +112,7 @@ def analyse(result: TrialResult, opts: TrialOptions, *, calib, perception, wall0
     ts["tracking_error_rad"] = log["tracking_error_rad"]
     ts["residual_force_n"] = log["residual_force_n"]
     ts["residual_moment_nm"] = log["residual_moment_nm"]
+    ts.update({k: log[k] for k in KINEMATICS_COLUMNS})  # joint coordinates, pelvis, GRF, box
     for i, name in enumerate(names):
         ts[f"act_{name}"] = sol.activations[:, i]
     for i, name in enumerate(names):

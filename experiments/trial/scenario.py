@@ -107,6 +107,12 @@ def build_reference(spec: TrialSpec, rng: np.random.Generator):
             BoxPlacement(name, t, lay, ref.box_positions[name][:2], ref.box_positions[name][2])
             for name, t, lay in layouts
         )
+    if getattr(spec, "motion_file", None):
+        # a recorded motion (OpenSim .mot) replaces the scripted one; the protocol's boxes,
+        # grasps and phases stay (sim/recorded.py)
+        from exolift.sim.recorded import reference_from_mot
+
+        ref = reference_from_mot(spec.motion_file, base=ref)
     return ref, placements, hold_hands
 
 

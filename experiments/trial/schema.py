@@ -70,6 +70,10 @@ TIMESERIES: dict[str, Column] = {
     "tracking_error_rad": Column(_F, "rad", "RMS joint tracking error of the human"),
     "residual_force_n": Column(_F, "N", "inverse-dynamics residual force on the pelvis"),
     "residual_moment_nm": Column(_F, "Nm", "inverse-dynamics residual moment on the pelvis"),
+    "tau_ref_limited_nm": Column(
+        _F, "Nm", "torque reference after the watchdog scale and the torque / rate limits"
+    ),
+    "watchdog_scale": Column(_F, "1", "safety watchdog's assistance scale (1 full, 0 none)"),
 }
 #: Per-muscle columns: ``act_<muscle>`` (static-optimisation activation, 0-1) and
 #: ``emg_<muscle>`` (processed EMG proxy, fraction of the simulated MVC).
@@ -77,6 +81,63 @@ MUSCLE_COLUMNS: dict[str, Column] = {
     "act_": Column(_F, "1", "muscle activation from static optimisation"),
     "emg_": Column(_F, "MVC", "processed EMG proxy, fraction of MVC"),
 }
+
+#: Per-foot ground reaction columns, ``<side>`` ``l``/``r`` (world frame, z up; the centre of
+#: pressure lies on the floor plane z = 0, the free moment is about the vertical through it).
+FOOT_SIDES = ("l", "r")
+#: The exoskeleton's couplings to the human (zero without the exoskeleton).
+EXO_COUPLINGS = ("belt", "chest", "cuff_l", "cuff_r")
+
+
+def kinematics_columns() -> dict[str, Column]:
+    """The full kinematics and kinetics of the human (for OpenSim): every joint coordinate,
+    the pelvis pose, each foot's ground reaction, each hand's load from the held box, the box
+    pose. Fixed for a model; in the written order."""
+    from exolift.sim.human import joint_names
+
+    out: dict[str, Column] = {}
+    for j in joint_names():
+        out[f"q_{j}_rad"] = Column(_F, "rad", f"joint coordinate {j} (model sign convention)")
+    for ax in "xyz":
+        out[f"pelvis_t{ax}_m"] = Column(_F, "m", f"pelvis origin {ax} in the world frame")
+    for name, what in (
+        ("rotation", "yaw about world z"),
+        ("tilt", "forward tilt about the yawed y axis"),
+        ("list", "roll about the pelvis x axis"),
+    ):
+        out[f"pelvis_{name}_rad"] = Column(_F, "rad", f"pelvis {what} (intrinsic z-y-x)")
+    for side in FOOT_SIDES:
+        for ax in "xyz":
+            out[f"grf_{side}_{ax}_n"] = Column(_F, "N", f"ground reaction force on foot {side}")
+        for ax in "xyz":
+            out[f"cop_{side}_{ax}_m"] = Column(_F, "m", f"centre of pressure of foot {side}")
+        out[f"free_moment_{side}_nm"] = Column(
+            _F, "Nm", f"ground free moment on foot {side} about the vertical at the COP"
+        )
+    for side in FOOT_SIDES:
+        for ax in "xyz":
+            out[f"hand_force_{side}_{ax}_n"] = Column(_F, "N", f"box's force on hand {side}")
+        for ax in "xyz":
+            out[f"hand_point_{side}_{ax}_m"] = Column(_F, "m", f"hand {side} grip point")
+        for ax in "xyz":
+            out[f"hand_torque_{side}_{ax}_nm"] = Column(
+                _F, "Nm", f"box's torque on hand {side} (about the grip point)"
+            )
+    for c in EXO_COUPLINGS:
+        for ax in "xyz":
+            out[f"exo_{c}_force_{ax}_n"] = Column(_F, "N", f"exoskeleton's {c} force on the human")
+        for ax in "xyz":
+            out[f"exo_{c}_point_{ax}_m"] = Column(_F, "m", f"the {c}'s point on the human")
+        for ax in "xyz":
+            out[f"exo_{c}_torque_{ax}_nm"] = Column(
+                _F, "Nm", f"exoskeleton's {c} torque on the human (about the point)"
+            )
+    for ax in "xyz":
+        out[f"box_{ax}_m"] = Column(_F, "m", f"box origin {ax} (the held box, else the target)")
+    for name in ("yaw", "pitch", "roll"):
+        out[f"box_{name}_rad"] = Column(_F, "rad", f"box {name} (intrinsic z-y-x)")
+    return out
+
 
 #: ``summary.json``: keys every summary has, and their JSON types.
 SUMMARY: dict[str, type | tuple[type, ...]] = {
@@ -113,6 +174,7 @@ METRICS: dict[str, type | tuple[type, ...]] = {
 def timeseries_columns(muscles: Iterable[str]) -> dict[str, Column]:
     """Every column of a trial's table with these muscles, in the written order."""
     out = dict(TIMESERIES)
+    out.update(kinematics_columns())
     muscles = list(muscles)
     for prefix, col in MUSCLE_COLUMNS.items():
         out.update({prefix + m: col for m in muscles})

@@ -5,9 +5,10 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass, field
 
-from exolift.errors import ExoliftError
-from exolift.sim.anthropometry import Subject
+from exolift.errors import ExoliftError, InvalidInputError
+from exolift.sim.anthropometry import MEAN_SUBJECT, Subject
 from exolift.sim.motion import MotionParams
+from exolift.validate import boolean, check_fields, choice, number, optional, shown
 from exolift.vocabulary import CONDITIONS, PAYLOADS_KG, PROTOCOLS
 
 #: The paper's protocols plus ``hold`` (a static hold of a posture, for the checks).
@@ -16,6 +17,33 @@ TRIAL_PROTOCOLS = (*PROTOCOLS, "hold")
 
 class TrialError(ExoliftError):
     """Bad trial settings."""
+
+
+class TrialInputError(TrialError, InvalidInputError):
+    """A trial setting of the wrong type or out of its range (also a ``ValueError``)."""
+
+
+#: The largest seed accepted (seeds are stored as int64 in the tables).
+MAX_SEED = 2**63 - 1
+
+
+def _num(**kw):
+    return lambda key, value: number(key, value, error=TrialInputError, **kw)
+
+
+def _instance(cls, hint: str):
+    def check(key, value):
+        if not isinstance(value, cls):
+            raise TrialInputError(f"{key} must be a {cls.__name__}, got {shown(value)}; {hint}")
+        return value
+
+    return check
+
+
+def _text(key, value):
+    if not isinstance(value, str) or not value:
+        raise TrialInputError(f"{key} must be a non-empty name, got {shown(value)}; pass a name")
+    return value
 
 
 @dataclass(frozen=True)
@@ -33,7 +61,8 @@ class TrialSpec:
     protocol: str = "baseline"
     condition: str = "no_exo"
     payload_kg: float = 10.0
-    subject: Subject = field(default_factory=lambda: Subject(height_m=1.76, mass_kg=72.0))
+    #: default: the paper's cohort mean, the same subject as the command line's default
+    subject: Subject = MEAN_SUBJECT
     seed: int = 0
     motion: MotionParams = field(default_factory=MotionParams)
     physics_dt_s: float = 0.001
@@ -47,8 +76,15 @@ class TrialSpec:
     subject_seed: int | None = None
     #: validation boxes of the held-out types and layouts (never seen by the vision models)
     held_out_boxes: bool = False
+    #: a recorded motion (OpenSim .mot, sim/recorded.py) to track instead of the scripted one
+    motion_file: str | None = None
 
     def __post_init__(self) -> None:
+        check_fields(self, _SPEC_RULES)
+        self._check_names()
+        self._check_rates()
+
+    def _check_names(self) -> None:
         if self.protocol not in TRIAL_PROTOCOLS:
             raise TrialError(f"unknown protocol {self.protocol!r}; use baseline or validation")
         if self.condition not in CONDITIONS:
@@ -56,20 +92,30 @@ class TrialSpec:
                 f"unknown condition {self.condition!r}; use one of {', '.join(CONDITIONS)}"
             )
         if self.protocol != "validation" and self.payload_kg not in PAYLOADS_KG:
-            raise TrialError(
+            raise TrialInputError(
                 f"payload {self.payload_kg:g} kg is not one of 5, 10, 15; pass --payload-kg 5|10|15"
+            )
+
+    def _check_rates(self) -> None:
+        if self.log_hz > 1.0 / self.physics_dt_s * (1 + 1e-9):
+            raise TrialInputError(
+                f"log_hz = {self.log_hz:g} Hz is faster than the physics rate "
+                f"{1 / self.physics_dt_s:g} Hz (physics_dt_s = {self.physics_dt_s:g} s); "
+                "choose e.g. 100 or 200 Hz"
             )
         steps_per_ctl = 1.0 / (self.physics_dt_s * self.human_control_hz)
         if abs(steps_per_ctl - round(steps_per_ctl)) > 1e-9 or round(steps_per_ctl) < 1:
-            raise TrialError(
-                f"human control rate {self.human_control_hz:g} Hz is not an integer divisor of "
-                f"the physics rate {1 / self.physics_dt_s:g} Hz; choose e.g. 250 or 500 Hz"
+            raise TrialInputError(
+                f"human_control_hz = {self.human_control_hz:g} Hz is not an integer divisor of "
+                f"the physics rate {1 / self.physics_dt_s:g} Hz (physics_dt_s = "
+                f"{self.physics_dt_s:g} s); choose e.g. 250 or 500 Hz"
             )
         steps_per_log = 1.0 / (self.physics_dt_s * self.log_hz)
         if abs(steps_per_log - round(steps_per_log)) > 1e-9 or round(steps_per_log) < 1:
-            raise TrialError(
-                f"log rate {self.log_hz:g} Hz is not an integer divisor of the physics rate "
-                f"{1 / self.physics_dt_s:g} Hz; choose e.g. 100 or 200 Hz"
+            raise TrialInputError(
+                f"log_hz = {self.log_hz:g} Hz is not an integer divisor of the physics rate "
+                f"{1 / self.physics_dt_s:g} Hz (physics_dt_s = {self.physics_dt_s:g} s); "
+                "choose e.g. 100 or 200 Hz"
             )
 
     @property
@@ -82,3 +128,42 @@ class TrialSpec:
             return int(self.subject_seed)
         key = f"{self.subject.id}|{self.subject.height_m:.6f}|{self.subject.mass_kg:.6f}"
         return zlib.crc32(key.encode())
+
+
+def _check_physics_dt(key, value):
+    """The physics step must host the controllers' 1 kHz SEA loop (an integer number of steps
+    per loop tick; :class:`exolift.controllers.rates.Rates`)."""
+    dt = number(
+        key,
+        value,
+        error=TrialInputError,
+        ge=1e-5,
+        le=1e-3,
+        why="s; the SEA loop runs at 1 kHz, and below 10 us a trial takes hours",
+    )
+    per_sea = 1.0 / (dt * 1000.0)
+    if abs(per_sea - round(per_sea)) > 1e-6 * per_sea:
+        raise TrialInputError(
+            f"{key} = {dt:g} s gives a physics rate of {1 / dt:g} Hz, not a multiple of the "
+            "controllers' 1000 Hz SEA loop; choose e.g. 0.001 or 0.0005"
+        )
+    return dt
+
+
+#: TrialSpec field -> check (the names and the rates' consistency are checked after).
+_SPEC_RULES = {
+    "protocol": lambda k, v: choice(k, v, TRIAL_PROTOCOLS, what="protocol", error=TrialInputError),
+    "condition": lambda k, v: choice(k, v, CONDITIONS, what="condition", error=TrialInputError),
+    "payload_kg": _num(ge=0.0, le=50.0, why="kg, a box"),
+    "subject": _instance(Subject, "build it with exolift.sim.anthropometry.Subject"),
+    "seed": _num(integer=True, ge=0, le=MAX_SEED, why="a random seed"),
+    "motion": _instance(MotionParams, "set it with a [motion] section"),
+    "physics_dt_s": _check_physics_dt,
+    "log_hz": _num(ge=1.0, le=1000.0, why="rows per second of timeseries.parquet"),
+    "tracking": _instance(TrackingGains, "build it with TrackingGains"),
+    "box_type": optional(_text),
+    "hold_depth": _num(ge=0.0, le=1.0, why="fraction of the full lowering"),
+    "human_control_hz": _num(ge=50.0, le=2000.0, why="computed-torque update rate, Hz"),
+    "subject_seed": optional(_num(integer=True, ge=0, le=MAX_SEED, why="a random seed")),
+    "held_out_boxes": lambda k, v: boolean(k, v, error=TrialInputError),
+}

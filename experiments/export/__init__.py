@@ -1,0 +1,1 @@
+"""Exports of trial folders to other tools: :mod:`.opensim` (``exolift export opensim``)."""
