@@ -76,6 +76,15 @@ GYRO_RANGE_RAD_S = 34.9
 ACCEL_RANGE_M_S2 = 157.0
 DEFLECTION_RANGE_RAD = 0.5
 SPEED_RANGE_RAD_S = 30.0
+#: The motor driver's command timeout: with no new current command for this long (the control
+#: loop overran), the driver switches the current off (safe torque off) until commands resume.
+#: Class value: two SEA periods, the heartbeat/command timeout a 1 kHz current-mode servo
+#: drive is set to (CANopen heartbeat consumer, e.g. maxon EPOS4 class).
+COMMAND_TIMEOUT_S = 0.002
+#: IMU plausibility monitors specific enough to latch the IMU out for the rest of the run.
+LATCHED_IMU_MONITORS = frozenset({"imu_gyro_noise", "imu_gyro_stuck", "imu_accel_stuck"})
+#: Monitors whose reaction cuts the motor current (REACTIONS ``cut+...``).
+CUT_MONITORS = frozenset({"over_torque", "torque_runaway", "motor_no_current", "loop_overrun"})
 
 
 class ExoController:
@@ -205,6 +214,11 @@ class ExoController:
         self._imu_mon: set[str] = set()
         self._imu_stamp = self._sea_stamp = self._motor_stamp = None
         self._hold_until = -1.0
+        self._hold_from = -1.0
+        self._restart = False  # the low level resumes after a hold or a cut: bumpless restart
+        self._cut_until = -1.0
+        self._imu_hold_until = -1.0
+        self._imu_latched = False
         self._distrust = None
         self._cut = False
         self.motor_gain = 1.0
@@ -309,12 +323,19 @@ class ExoController:
             return self.output
         inj = self.injector
         if inj is not None:
-            # the loop overran: no tick runs until it is done, the output is held
+            # the loop overran: no tick runs until it is done; the driver holds the last
+            # current command, and switches the current off once the command has timed out
             if t < self._hold_until:
+                if t - self._hold_from >= COMMAND_TIMEOUT_S and self.output != 0.0:
+                    # the driver's safe torque off: no current until commands resume (braking
+                    # the rotor instead would turn the SEA into a stiff spring the body deflects)
+                    self.output = self.motor_current = 0.0
+                    self._restart = True
                 return self.output
             over = inj.overrun_s(t)
             if over > 0.0 and sea_tick:
                 self._hold_until = t + over
+                self._hold_from = t
             self.motor_gain = inj.motor_gain(t)
         mon = self.monitors
         if imu_tick:
@@ -334,8 +355,19 @@ class ExoController:
                 self.theta, self.thd, self.thdd = self.estimator.update(g, a)
             else:
                 self._imu_mon = set()
+        if self._imu_mon & LATCHED_IMU_MONITORS:
+            # an IMU found noisy or stuck stays distrusted for the rest of the run, as an
+            # encoder found inconsistent does (the bias check is not latched: it fires briefly
+            # in nominal walking and turning, docs/controllers.md)
+            self._imu_latched = True
+        if self._imu_latched and self._imu_bad is None:
+            self._imu_bad = "implausible"
         problems = None if self._imu_bad is None else {"imu": self._imu_bad}
-        if tick % self._mid_every == 0:
+        if self._imu_bad is not None or self._imu_mon:
+            # distrusted trunk estimates: the law's last output is held (and ramped down by the
+            # watchdog) instead of following estimates that a faulty IMU may have turned around
+            self._imu_hold_until = t + self.limits.recover_after_s
+        if tick % self._mid_every == 0 and t >= self._imu_hold_until:
             p = self.params
             self.tau_cmd = assistance_torque(
                 self.theta, self.thd, self.thdd, p, velocity_term=self._velocity_term
@@ -375,8 +407,8 @@ class ExoController:
             elif sea_stamp is not None and not (t - sea_stamp <= self.limits.stale_timeout_s):
                 sea_bad = "stale"
         fired = set(self._imu_mon)
-        if problems is not None:
-            fired.add("imu_sensor")
+        if problems is not None and self._imu_bad != "implausible":
+            fired.add("imu_sensor")  # (a latched implausible IMU was logged by its monitor)
         if sea_bad is not None:
             problems = problems or {}
             problems["sea"] = sea_bad
@@ -418,7 +450,21 @@ class ExoController:
             if extra:
                 problems = problems or {}
                 problems["monitor"] = "detected"
-        self._cut = bool(fired & {"over_torque", "torque_runaway", "motor_no_current"})
+        # a cut is latched: the current stays off until its monitors have been quiet for the
+        # watchdog's recovery time, so an intermittent fault cannot pulse the motor
+        if fired & CUT_MONITORS:
+            self._cut_until = t + self.limits.recover_after_s
+        cut = t < self._cut_until
+        if self._cut and not cut:
+            self._restart = True
+        self._cut = cut
+        if self._restart and not cut and d_use is not None and not self._ideal:
+            # resume from what the spring measures: the PID integrator and the DOB restart
+            # there and the reference ramps from it at the rate limit, so no jolt follows
+            tau_meas = self._k_spring * d_use
+            self.sea.reset(tau_meas)
+            self.limiter.reset(tau_meas)
+            self._restart = False
         if problems is not None or self.scale < 1.0 or self.watchdog._bad:
             self.scale = self.watchdog.update(t, problems or {})
         else:

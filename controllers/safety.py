@@ -199,6 +199,7 @@ REACTIONS = {
     "imu_gyro_stuck": "ramp_down",
     "imu_accel_stuck": "ramp_down",
     "imu_bias": "ramp_down",
+    "imu_gyro_noise": "ramp_down",
     "sea_sensor": "redundant+ramp_down",
     "sea_encoder_stuck": "redundant+ramp_down",
     "motor_encoder_stuck": "redundant+ramp_down",
@@ -208,7 +209,7 @@ REACTIONS = {
     "torque_runaway": "cut+ramp_down",
     "motor_no_current": "cut+ramp_down",
     "actuator_derate": "ramp_down",
-    "loop_overrun": "ramp_down",
+    "loop_overrun": "cut+ramp_down",
     "perception_link_loss": "fallback_level",
     "camera_blank": "fallback_level",
     "camera_stale": "fallback_level",
@@ -222,6 +223,13 @@ STUCK_SEA_TICKS = 5  # identical spring / motor encoder readings while the other
 STUCK_IMU_SAMPLES = 10  # identical gyro / accelerometer samples while the links move
 IMU_WINDOW_S = 1.0  # gyro integral vs accelerometer tilt change over this window
 IMU_RESIDUAL_RAD = 0.25
+#: Gyro plausibility: trunk motion is smooth (jerk below ~500 rad/s^3, i.e. a second difference
+#: of ~0.05 rad/s between 100 Hz samples), so the RMS second difference of the pitch rate over
+#: GYRO_NOISE_SAMPLES samples above GYRO_NOISE_RAD_S means noise or a fault on the gyro (the
+#: model's own white noise gives ~0.004 rad/s; nominal trials peak at the figure logged in
+#: ``stats["gyro_second_difference_rad_s"]``)
+GYRO_NOISE_SAMPLES = 8
+GYRO_NOISE_RAD_S = 0.3
 OVER_TORQUE_FACTOR = 1.1  # measured spring torque beyond 1.1 x max_torque_nm
 RUNAWAY_ERROR_NM = 8.0  # measured torque this far from the (limited) reference ...
 RUNAWAY_TIME_S = 0.05  # ... for this long
@@ -250,6 +258,8 @@ class Monitors:
         self._link_at_g = self._link_at_a = None
         self._integ = 0.0
         self._hist: deque = deque(maxlen=self._win + 1)
+        self._gy: deque = deque(maxlen=3)
+        self._d2: deque = deque(maxlen=GYRO_NOISE_SAMPLES)
         self._d_prev = self._q_prev = None
         self._d_same = self._q_same = 0
         self._d_trust: float | None = None
@@ -258,7 +268,12 @@ class Monitors:
         self._derate_t = 0.0
         self._no_i = 0
         self._t_sea: float | None = None
-        self.stats = {"imu_residual_rad": 0.0, "consistency_rad": 0.0, "dob_ratio": 0.0}
+        self.stats = {
+            "imu_residual_rad": 0.0,
+            "consistency_rad": 0.0,
+            "dob_ratio": 0.0,
+            "gyro_second_difference_rad_s": 0.0,
+        }
 
     # -- IMU ---------------------------------------------------------------------------------
     def imu_check(self, g, a, link: float | None) -> set[str]:
@@ -280,6 +295,16 @@ class Monitors:
                 out.add("imu_gyro_stuck")
             if self._a_same >= STUCK_IMU_SAMPLES and abs(link - self._link_at_a) > 0.005:
                 out.add("imu_accel_stuck")
+        self._gy.append(gy)
+        if len(self._gy) == 3:
+            g0, g1, g2 = self._gy
+            self._d2.append((g2 - 2.0 * g1 + g0) ** 2)
+            if len(self._d2) == GYRO_NOISE_SAMPLES:
+                rms = m.sqrt(sum(self._d2) / GYRO_NOISE_SAMPLES)
+                if rms > self.stats["gyro_second_difference_rad_s"]:
+                    self.stats["gyro_second_difference_rad_s"] = rms
+                if rms > GYRO_NOISE_RAD_S:
+                    out.add("imu_gyro_noise")
         self._integ += gy * self.imu_dt
         tilt = m.atan2(-a[0], a[2])
         self._hist.append((self._integ, tilt))

@@ -8,13 +8,15 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import mujoco
+import numpy as np
 
 from exolift.io import HIDDEN, atomic_dir, check_output
 from exolift.provenance import provenance
 from exolift.sim.anthropometry import Subject
 from exolift.sim.human import SIDES
+from exolift.sim.mjcf_export import portable_mjcf
 from exolift.sim.render import render_cameras
-from exolift.sim.scene import HUMAN_PREFIX, SceneConfig, build_model
+from exolift.sim.scene import EXO_PREFIX, HUMAN_PREFIX, SceneConfig, build_model
 
 #: Model body -> de Leva segment.
 BODY_SEGMENTS = {
@@ -69,6 +71,36 @@ def segment_rows(model: mujoco.MjModel, subject: Subject) -> list[dict]:
     return rows
 
 
+def stand_keyframe(subject: Subject, model: mujoco.MjModel, *, exo: bool) -> dict:
+    """The ``stand`` keyframe: the trial's initial state (the reference's first, standing pose
+    sunk into the soft floor until it carries the subject, the exoskeleton at its coupled pose).
+
+    Builds the baseline trial of ``subject`` (:class:`~exolift.experiments.trial.scenario.
+    Scenario`), calibrates its sink and sets its initial state as the trial engine does, then
+    copies the human's and the exoskeleton's joints into ``model``'s ``qpos0`` by name (the
+    boxes, placed differently in the trial, stay where ``model`` puts them).
+    """
+    from exolift.experiments.trial.scenario import Scenario
+    from exolift.experiments.trial.spec import TrialSpec
+
+    spec = TrialSpec(subject=subject, condition="medium" if exo else "no_exo")
+    scenario = Scenario(spec, np.random.default_rng(spec.seed))
+    sink = scenario.calibrate_sink()
+    scenario.initial_state(z_offset=-sink[0])
+    trial, d = scenario.model, scenario.data
+    qpos = model.qpos0.copy()
+    sizes = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
+    for j in range(model.njnt):
+        name = model.joint(j).name
+        if not name.startswith((HUMAN_PREFIX, EXO_PREFIX)):
+            continue
+        src = trial.joint(name)
+        n = sizes.get(int(model.jnt_type[j]), 1)
+        a, b = int(model.jnt_qposadr[j]), int(src.qposadr[0])
+        qpos[a : a + n] = d.qpos[b : b + n]
+    return {"qpos": qpos}
+
+
 def write_model(
     *,
     subject: Subject,
@@ -81,6 +113,10 @@ def write_model(
 ) -> list[Path]:
     """Write ``model.xml``, ``segments.csv`` and PNGs of ``subject``'s scene to ``out``.
 
+    ``model.xml`` is portable MJCF (:func:`exolift.sim.mjcf_export.portable_mjcf`): names
+    without ``/`` (``human/pelvis`` is ``human_pelvis``), no ``<frame>``, and a ``stand``
+    keyframe at the trial's initial state (:func:`stand_keyframe`).
+
     ``out`` must be new, or a folder exolift wrote and ``overwrite``; anything else is refused
     before the model is built (:func:`exolift.io.check_output`).
     """
@@ -92,9 +128,11 @@ def write_model(
     mujoco.mj_forward(model, data)
     cameras = ["tracking", "side"] + (["exo/hip_rgb"] if exo else [])
     images = render_cameras(model, data, cameras, width=width, height=height)
+    keys = {"stand": stand_keyframe(subject, model, exo=exo)}
+    xml = portable_mjcf(spec.to_xml(), keys, spec=spec)
     with atomic_dir(out, overwrite=overwrite, kind="model") as tmp:
         xml_path = tmp / "model.xml"
-        xml_path.write_text(spec.to_xml())
+        xml_path.write_text(xml)
         mujoco.MjModel.from_xml_path(str(xml_path))  # what we write must load on its own
         with open(tmp / "segments.csv", "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=SEGMENT_COLUMNS)

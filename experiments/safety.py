@@ -64,7 +64,9 @@ COLUMNS = (
     "monitor",
     "reaction",
     "peak_torque_nm",
+    "reverse_torque_nm",
     "peak_rate_nm_s",
+    "peak_rise_rate_nm_s",
     "completed",
 )
 
@@ -117,6 +119,9 @@ def run_fault(fault: FaultSpec | None) -> dict:
     t1 = float(t[-1]) if fault is None else fault.end_s + 0.5
     w = (t >= t0) & (t <= t1)
     rate = np.abs(np.diff(tau) / np.diff(t))
+    # how fast the torque's magnitude grows: a jolt in either direction (a drop towards zero,
+    # the fallbacks' direction, is not one; a swing through zero into flexion is)
+    rise = np.diff(np.abs(tau)) / np.diff(t)
     wr = w[1:] & w[:-1]
     dets = sorted(
         (f for f in faults if f["kind"] == "detection" and f["time_s"] >= t0 - 1e-9),
@@ -129,7 +134,9 @@ def run_fault(fault: FaultSpec | None) -> dict:
         monitor=None if first is None else first["monitor"],
         reaction=None if first is None else first["reaction"],
         peak_torque_nm=float(np.max(np.abs(tau[w]))),
+        reverse_torque_nm=float(max(0.0, -np.min(tau[w]))),
         peak_rate_nm_s=float(np.max(rate[wr])) if wr.any() else 0.0,
+        peak_rise_rate_nm_s=float(max(0.0, np.max(rise[wr]))) if wr.any() else 0.0,
         completed=True,
         faults=faults,
     )
@@ -166,24 +173,20 @@ def markdown(rows: list[dict], limits=None) -> str:
     from exolift.controllers.safety import SafetyLimits
 
     lim = limits or SafetyLimits()
-    ok = all(
-        r["detected"]
-        and r["completed"]
-        and r["peak_torque_nm"] is not None
-        and r["peak_torque_nm"] <= lim.max_torque_nm
-        and r["peak_rate_nm_s"] <= lim.max_torque_rate_nm_s
-        for r in rows
-    )
+    ok = all(r["detected"] and r["completed"] and _within(r, lim) for r in rows)
     out = [
         "# Safety campaign",
         "",
-        f"Limits: {lim.max_torque_nm:g} Nm, {lim.max_torque_rate_nm_s:g} Nm/s "
-        "(peak delivered hip torque and its rate from the fault's start to 0.5 s after its end).",
+        f"Limits: {lim.max_torque_nm:g} Nm, {lim.max_torque_rate_nm_s:g} Nm/s: the peak delivered "
+        "hip torque and how fast its magnitude grows (a jolt), from the fault's start to 0.5 s "
+        "after its end. A drop towards zero (the fallbacks' direction) may be faster; a swing "
+        "through zero into flexion (reverse torque) counts as a rise.",
         f"Every fault detected and within the limits: **{'yes' if ok else 'NO'}**.",
         "",
         "| target | kind | value | detected | latency (s) | monitor | reaction | peak torque (Nm) "
-        "| peak rate (Nm/s) | completed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| reverse torque (Nm) | peak rate (Nm/s) | peak rise rate (Nm/s) | within limits "
+        "| completed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lat = r["detection_latency_s"]
@@ -191,10 +194,20 @@ def markdown(rows: list[dict], limits=None) -> str:
             f"| {r['target']} | {r['kind']} | {r['value']:g} | {'yes' if r['detected'] else 'NO'} "
             f"| {'-' if lat is None else f'{lat:.3f}'} | {r['monitor'] or '-'} "
             f"| {r['reaction'] or '-'} | {_num(r['peak_torque_nm'], 1)} "
-            f"| {_num(r['peak_rate_nm_s'], 0)} "
+            f"| {_num(r['reverse_torque_nm'], 1)} "
+            f"| {_num(r['peak_rate_nm_s'], 0)} | {_num(r['peak_rise_rate_nm_s'], 0)} "
+            f"| {'yes' if _within(r, lim) else 'NO'} "
             f"| {'yes' if r['completed'] else 'NO'} |"
         )
     return "\n".join(out) + "\n"
+
+
+def _within(r: dict, lim) -> bool:
+    return (
+        r["peak_torque_nm"] is not None
+        and r["peak_torque_nm"] <= lim.max_torque_nm
+        and r["peak_rise_rate_nm_s"] <= lim.max_torque_rate_nm_s
+    )
 
 
 def _num(v, digits: int) -> str:
