@@ -308,6 +308,36 @@ def check_output(
     return p
 
 
+def check_output_file(path: str | Path, *, overwrite: bool = False, flag: str = "--out") -> Path:
+    """Refuse a single-file output that would destroy something, before any work starts.
+
+    ``path`` must be new, or a JSON file exolift wrote (it names ``versions.exolift``), and
+    that one is replaced only with ``overwrite``; a folder, a special path, an unwritable
+    parent are refused (:class:`OutputError`, one line).
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{flag} {path} is a folder; pass a file name")
+    if path.exists() or path.is_symlink():
+        try:
+            ours = "exolift" in json.loads(path.read_text()).get("versions", {})
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if not ours:
+            raise OutputError(
+                f"{flag} {path} exists and was not written by exolift; choose a new file"
+            )
+        if not overwrite:
+            raise OutputError(
+                f"{flag} {path} holds earlier exolift output; pass --overwrite to replace it "
+                "or choose a new file"
+            )
+    parent = _existing_ancestor(path.resolve().parent)
+    if not os.access(parent, os.W_OK):
+        raise OutputError(f"{flag} {path}: {parent} is not writable; choose another place")
+    return path
+
+
 @contextlib.contextmanager
 def termination_raises() -> Iterator[None]:
     """Within the block, SIGTERM and SIGHUP raise :func:`terminated` (a ``KeyboardInterrupt``,

@@ -385,3 +385,21 @@ def test_a_local_ray_instance_binds_to_loopback(monkeypatch):
     init = [c[1] for c in calls if c[0] == "init"][0]
     assert init["_node_ip_address"] == "127.0.0.1" and init["include_dashboard"] is False
     assert init["num_cpus"] == 2 and "address" not in init
+
+
+def test_bench_out_never_replaces_a_file_exolift_did_not_write(tmp_path, capsys):
+    """`exolift bench --out FILE`: a user's file is refused (even with --overwrite), an earlier
+    bench file only with --overwrite; both before any benchmark runs."""
+    from exolift.experiments.cli import main
+
+    mine = tmp_path / "notes.json"
+    mine.write_text('{"my": "data"}')
+    assert main(["bench", "--out", str(mine), "--overwrite"]) == 2
+    assert mine.read_text() == '{"my": "data"}'
+    assert "not written by exolift" in capsys.readouterr().err
+    ours = tmp_path / "bench.json"
+    ours.write_text('{"versions": {"exolift": "0.1.0"}}')
+    assert main(["bench", "--out", str(ours)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["bench", "--out", str(tmp_path)]) == 2
+    assert ours.read_text() == '{"versions": {"exolift": "0.1.0"}}'
