@@ -3,7 +3,9 @@
 Both figures come from one run on one model: the 30 s baseline stoop trial (mean subject,
 10 kg, medium assistance with the full controller cascade) is run; then raw ``mj_step`` is
 timed on the same compiled model from the same mid-trial state (controls held). The ratio is
-closed-loop physics steps per second over raw ones.
+closed-loop physics steps per second over raw ones. The trial's physics model has no muscles
+(they never act in the trial; static optimisation evaluates them afterwards): the raw rate of
+the same scene with them (``raw_mj_step_with_muscles_per_s``) is reported beside it.
 """
 
 from __future__ import annotations
@@ -12,6 +14,22 @@ import time
 
 import mujoco
 import numpy as np
+
+
+def _raw_rate(model, physics, snapshot, trial_data, steps: int) -> float:
+    """Raw ``mj_step`` rate of ``model`` (the muscled twin of ``physics``) from ``snapshot``
+    (a state of ``physics``; controls mapped by actuator name, muscles idle)."""
+    qpos, qvel, _, ctrl, qfrc_applied, t = snapshot
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:], d.qfrc_applied[:], d.time = qpos, qvel, qfrc_applied, t
+    for a in range(physics.nu):
+        d.ctrl[model.actuator(physics.actuator(a).name).id] = ctrl[a]
+    d.eq_active[:] = trial_data.eq_active
+    mujoco.mj_forward(model, d)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, d)
+    return steps / (time.perf_counter() - t0)
 
 
 def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
@@ -64,6 +82,9 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
     for _ in range(raw_steps):
         mujoco.mj_step(m, d)
     raw_s = time.perf_counter() - t3
+    # the same scene with the muscles (what the physics model was before they were taken
+    # out of it: 34 muscle actuators on wrapping spatial tendons), from the same state
+    raw_muscles = _raw_rate(trial.scene.muscle_model, trial.model, snapshot, trial.data, raw_steps)
     steps = result.steps
     closed = steps / loop_s
     raw = raw_steps / raw_s
@@ -73,6 +94,9 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
         "closed_loop_steps_per_s": closed,
         "raw_mj_step_per_s": raw,
         "closed_loop_over_raw": closed / raw,
+        "raw_mj_step_with_muscles_per_s": raw_muscles,
+        "raw_muscle_free_over_with_muscles": raw / raw_muscles,
+        "closed_loop_over_raw_with_muscles": closed / raw_muscles,
         "realtime_factor_physics": steps * spec.physics_dt_s / loop_s,
         "realtime_factor_total": steps * spec.physics_dt_s / (setup_s + loop_s + post_s),
         "setup_s": setup_s,

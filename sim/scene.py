@@ -15,7 +15,7 @@ from exolift.errors import InvalidInputError
 from exolift.sim.anthropometry import Subject
 from exolift.sim.boxes import BoxPlacement, Catalogue, add_box, load_catalogue
 from exolift.sim.exo import ExoConfig, couple, exo_spec
-from exolift.sim.human import human_mjcf, landmarks
+from exolift.sim.human import human_mjcf, landmarks, muscle_names
 from exolift.sim.paths import asset_path
 
 HUMAN_PREFIX = "human/"
@@ -128,13 +128,26 @@ def _add_clutter(spec: mujoco.MjSpec, n: int, rng: np.random.Generator) -> None:
         )
 
 
-def build_spec(subject: Subject, config: SceneConfig | None = None) -> mujoco.MjSpec:
-    """The composed scene as an MjSpec (not compiled)."""
+def build_spec(
+    subject: Subject, config: SceneConfig | None = None, *, muscles: bool = True
+) -> mujoco.MjSpec:
+    """The composed scene as an MjSpec (not compiled).
+
+    ``muscles=False``: the same scene without the human's muscle actuators and their spatial
+    tendons (the muscles' sites and wrapping geoms, which neither collide nor weigh, stay, so
+    bodies, joints, geoms and sites are numbered the same): a physics model for trials that
+    do not drive the muscles, whose moments static optimisation computes afterwards in the
+    model with them.
+    """
     config = config or SceneConfig()
     spec = mujoco.MjSpec.from_file(str(asset_path("scene", "scene.xml")))
     spec.geom("floor").material = f"floor_{config.floor}"
 
     human = mujoco.MjSpec.from_string(human_mjcf(subject))
+    if not muscles:
+        for name in muscle_names():
+            human.delete(human.actuator(name))
+            human.delete(human.tendon(name))
     spec.attach(human, prefix=HUMAN_PREFIX, frame=spec.worldbody.add_frame())
 
     hip_z = landmarks(subject).hip

@@ -11,6 +11,8 @@ activations in [0, 1]); strength-scaled reserves take what the muscles cannot, a
 
 from __future__ import annotations
 
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -52,13 +54,37 @@ class MuscleSolution:
     converged_fraction: float
 
 
+#: Physics models compiled without muscles -> what gives their muscled twin (same subject,
+#: same qpos/qvel layout; see :func:`register_muscle_model`).
+_MUSCLE_MODELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def register_muscle_model(
+    model: mujoco.MjModel, twin: mujoco.MjModel | Callable[[], mujoco.MjModel]
+) -> None:
+    """Record the muscled twin (a model, or a callable that compiles it) of a physics model
+    without muscles: :func:`muscle_gains` and :func:`solve_trial` given ``model`` use it."""
+    _MUSCLE_MODELS[model] = twin
+
+
+def with_muscles(model: mujoco.MjModel) -> mujoco.MjModel:
+    """``model``'s registered muscled twin, or ``model`` itself."""
+    twin = _MUSCLE_MODELS.get(model)
+    if twin is None:
+        return model
+    return twin() if callable(twin) else twin
+
+
 def muscle_gains(
     model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray, *, prefix: str = "human/"
 ) -> tuple[np.ndarray, np.ndarray]:
     """Moment per unit activation and passive moment at each frame.
 
-    Returns ``gains`` (frames, len(SO_JOINTS), muscles) in Nm and ``passive`` (frames, joints).
+    ``model`` has the muscles, or is a physics model without them whose muscled twin was
+    registered (:func:`register_muscle_model`; a trial's is). Returns ``gains`` (frames,
+    len(SO_JOINTS), muscles) in Nm and ``passive`` (frames, joints).
     """
+    model = with_muscles(model)
     data = mujoco.MjData(model)
     names = muscle_names()
     acts = np.array([model.actuator(prefix + n).id for n in names])

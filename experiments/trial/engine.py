@@ -43,7 +43,7 @@ from exolift.sim.motion import Reference
 #: The observer hooks :class:`Trial` calls (see its docstring).
 HOOKS = ("before_step", "after_step", "before_control", "after_control")
 
-_BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
+_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)  # a plain int: cheaper as an index
 
 
 @dataclass
@@ -63,7 +63,7 @@ class TrialResult:
     qpos: np.ndarray  # (n_log, nq) full state at the log ticks, for static optimisation
     qvel: np.ndarray
     qacc: np.ndarray  # (n_log, nv) the accelerations the physics produced at those ticks
-    model: mujoco.MjModel
+    model: mujoco.MjModel  # the scene with the muscles (the physics model has none), same qpos
     joint_torques: dict  # joint -> (n_log,) torque of the human's joint actuators (Nm)
     sink_m: tuple
 
@@ -356,7 +356,7 @@ class Trial:
             qpos=rec.qpos[:n],
             qvel=rec.qvel[:n],
             qacc=rec.qacc[:n],
-            model=self.model,
+            model=self.scene.muscle_model,
             joint_torques={j: rec.tau_log[:n, i].copy() for i, j in enumerate(self.joints)},
             sink_m=self.sink_m,
         )

@@ -23,9 +23,9 @@ MIN_HEAD_FRACTION = 0.35
 MAX_TRACKING_ERROR_RAD = 0.6
 
 BAD_WARNINGS = (
-    (mujoco.mjtWarning.mjWARN_BADQACC, "non-finite or huge acceleration"),
-    (mujoco.mjtWarning.mjWARN_BADQVEL, "non-finite or huge velocity"),
-    (mujoco.mjtWarning.mjWARN_BADQPOS, "non-finite or huge position"),
+    (int(mujoco.mjtWarning.mjWARN_BADQACC), "non-finite or huge acceleration"),
+    (int(mujoco.mjtWarning.mjWARN_BADQVEL), "non-finite or huge velocity"),
+    (int(mujoco.mjtWarning.mjWARN_BADQPOS), "non-finite or huge position"),
 )
 
 

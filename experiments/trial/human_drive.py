@@ -22,6 +22,12 @@ from exolift.experiments.trial.scenario import SOLE_MOMENT_ARM_M, Scenario
 from exolift.experiments.trial.spec import TrialSpec
 from exolift.sim.motion import PHASES, SAMPLE_HZ, coords_to_state
 
+#: Plain ints: comparing an int array against a pybind enum costs ~25 us a call.
+_EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+#: mj_step1 has already run the position and velocity stages (and their sensors) of the
+#: state the human's inverse dynamics is evaluated at: only the acceleration stage is redone.
+_SKIP_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)
+
 
 class HumanDrive:
     """Computed-torque tracking of the reference by the human of a :class:`Scenario`.
@@ -40,6 +46,12 @@ class HumanDrive:
         self._row_range = np.arange(scene.coupling_rows + 12)
         self._followers: dict = {}
         self._wscale = np.tile(np.r_[np.ones(3), np.full(3, SOLE_MOMENT_ARM_M)], 2)
+        self._e = np.empty(6 + len(scene.j_vadr))
+        self._rv = slice(scene.root_vadr, scene.root_vadr + 6)
+        self._rq = slice(scene.root_qadr, scene.root_qadr + 3)
+        self._rquat = slice(scene.root_qadr + 3, scene.root_qadr + 7)
+        self._tau_o = np.zeros(m.nv)
+        self._minv_tau = np.zeros(m.nv)
 
     # -- per run ----------------------------------------------------------------------------
     def prepare(self, n_steps: int, sink_m: tuple[float, float]) -> None:
@@ -75,12 +87,11 @@ class HumanDrive:
         s = self.scene
         m, d = s.model, s.data
         vh, jv = s.human_v, s.j_vadr
-        r_q, r_v = s.root_qadr, s.root_vadr
         q_ref, v_ref, acc_ref = coords_to_state(self.c[k], self.cd[k], self.cdd[k])
         # errors in generalised velocity coordinates
-        e = np.empty(6 + len(jv))
-        e[:3] = q_ref[:3] - d.qpos[r_q : r_q + 3]
-        mujoco.mju_subQuat(self._quat_err, q_ref[3:7], d.qpos[r_q + 3 : r_q + 7])
+        e = self._e
+        e[:3] = q_ref[:3] - d.qpos[self._rq]
+        mujoco.mju_subQuat(self._quat_err, q_ref[3:7], d.qpos[self._rquat])
         e[3:6] = self._quat_err
         e[6:] = q_ref[7:] - d.qpos[s.j_qadr]
         ed = v_ref - d.qvel[vh]
@@ -89,9 +100,13 @@ class HumanDrive:
         a_full[vh] = acc_ref + self.kp * e + self.kd * ed
         self.follower_dynamics(a_full, held)
         # inverse dynamics at the current state for the desired accelerations: the contact,
-        # grasp and coupling forces are those consistent with them (soft-constraint inverse)
+        # grasp and coupling forces are those consistent with them (soft-constraint inverse).
+        # The position and velocity stages are mj_step1's (bitwise what mj_inverse would
+        # recompute); mj_inverse's position stage leaves no constraint islands, so the
+        # mj_step2 that follows solved the constraints as one problem: keep it that way
         d.qacc[:] = a_full
-        mujoco.mj_inverse(m, d)
+        mujoco.mj_inverseSkip(m, d, _SKIP_STAGE, 0)
+        d.nisland = 0
         tau = d.qfrc_inverse.copy()
         if not self.guide_all[k]:
             # feet planted: the ground, not the residual, supplies the wrench the pelvis
@@ -100,8 +115,8 @@ class HumanDrive:
         tj = tau[jv]
         np.clip(tj, -s.reserve_lim, s.reserve_lim, out=tj)
         d.ctrl[s.reserve] = tj
-        res = tau[r_v : r_v + 6].copy()
-        d.qfrc_applied[r_v : r_v + 6] = res
+        res = tau[self._rv].copy()
+        d.qfrc_applied[self._rv] = res
         if not log_now:
             return None
         return res, float(np.sqrt(np.mean(e[6:] ** 2)))
@@ -126,7 +141,7 @@ class HumanDrive:
         jac = self._jfeet
         for k, site in enumerate(s.soles):
             mujoco.mj_jacSite(m, d, jac[6 * k : 6 * k + 3], jac[6 * k + 3 : 6 * k + 6], site)
-        rv = slice(s.root_vadr, s.root_vadr + 6)
+        rv = self._rv
         # weighted least norm: a sole moment costs as much as the force that gives it at
         # SOLE_MOMENT_ARM_M, so roll and pitch balance come mostly from shifting load between
         # the feet and along them (forces), not from moments a foot cannot hold
@@ -150,8 +165,8 @@ class HumanDrive:
             n_rows += 12
         rows = self._row_range[:n_rows]
         if n_rows and not (
-            np.all(d.efc_type[:n_rows] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-            and (n_rows == d.nefc or d.efc_type[n_rows] != mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+            np.all(d.efc_type[:n_rows] == _EQUALITY)
+            and (n_rows == d.nefc or int(d.efc_type[n_rows]) != _EQUALITY)
         ):
             raise DivergenceError(f"t={d.time:.3f} s: unexpected equality constraint rows")
         return other, rows
@@ -166,8 +181,8 @@ class HumanDrive:
                 other = np.union1d(other, self.scene.exo_v)
             mask = np.zeros(self.scene.model.nv, dtype=bool)
             mask[other] = True
-            cached = self._followers[held] = (other, mask)
-        other, mask = cached
+            cached = self._followers[held] = (other, mask, ~mask)
+        other, mask, _ = cached
         _, rows = self.constrained(held)
         return other, rows, mask
 
@@ -188,13 +203,15 @@ class HumanDrive:
         other, rows, mask = self.constrained_all(held)
         if other.size == 0:
             return
-        tau_o = np.zeros(m.nv)
+        not_mask = self._followers[held][2]
+        tau_o = self._tau_o
+        tau_o[:] = 0.0
         tau_o[other] = d.qfrc_passive[other] - d.qfrc_bias[other]
         for a, dof, gear in s.exo_act:
             tau_o[dof] += gear * d.ctrl[a]
-        minv_tau = np.zeros(m.nv)
+        minv_tau = self._minv_tau
         mujoco.mj_solveM(m, d, minv_tau.reshape(1, -1), tau_o.reshape(1, -1))
-        minv_tau[~mask] = 0.0
+        minv_tau[not_mask] = 0.0
         if rows.size == 0:
             a_full[other] = minv_tau[other]
             return
@@ -202,7 +219,7 @@ class HumanDrive:
         jo = jac * mask
         minv_jt = np.zeros_like(jo)
         mujoco.mj_solveM(m, d, minv_jt, jo)
-        minv_jt[:, ~mask] = 0.0
+        minv_jt[:, not_mask] = 0.0
         a_mat = jo @ minv_jt.T + np.diag(d.efc_R[rows])
         b = d.efc_aref[rows] - jac[:, s.human_v] @ a_full[s.human_v] - jo @ minv_tau
         f = np.linalg.solve(a_mat, b)

@@ -103,18 +103,47 @@ class Recorder:
         self._foot_geoms = [
             {g for g in range(m.ngeom) if m.geom_bodyid[g] == b} for b in self._feet
         ]
+        # geom -> foot index (0, 1) or -1: the contact loop looks each geom up once
+        self._foot_of = np.full(m.ngeom, -1, dtype=int)
+        for k, geoms in enumerate(self._foot_geoms):
+            self._foot_of[list(geoms)] = k
+        self._jac6 = np.zeros((6, m.nv))
         self._q_cols = [f"q_{j}_rad" for j in s.joints]
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._f6 = np.zeros(6)
         self._rv = slice(s.root_vadr, s.root_vadr + 6)
-        # each coupling: (column name, first row, rows, human site)
+        # each coupling: (first row, rows, human site, its body, its columns)
         self._couplings = []
         for eq, (_, r0) in zip(s.coupling_eq, s.coupling_force_rows, strict=True):
             rows = 6 if m.eq_type[eq] == mujoco.mjtEq.mjEQ_WELD else 3
             site = int(m.eq_obj1id[eq])
             name = m.equality(eq).name.removeprefix("coupling_")  # belt, chest, cuff_l, ...
-            self._couplings.append((name, r0, rows, site))
+            cols = tuple(
+                [self.log[f"exo_{name}_{what}_{ax}_{unit}"] for ax in "xyz"]
+                for what, unit in (("force", "n"), ("point", "m"), ("torque", "nm"))
+            )
+            self._couplings.append((r0, rows, site, int(m.site_bodyid[site]), cols))
+        # the columns' arrays, looked up once (not by formatted name at every tick)
+        log = self.log
+        self._q_arr = [log[c] for c in self._q_cols]
+        self._pelvis_cols = [log[f"pelvis_t{ax}_m"] for ax in "xyz"]
+        self._foot_cols = [
+            (
+                [log[f"grf_{side}_{ax}_n"] for ax in "xyz"],
+                [log[f"cop_{side}_{ax}_m"] for ax in "xyz"],
+                log[f"free_moment_{side}_nm"],
+            )
+            for side in FOOT_SIDES
+        ]
+        self._hand_cols = [
+            tuple(
+                [log[f"hand_{what}_{side}_{ax}_{unit}"] for ax in "xyz"]
+                for what, unit in (("point", "m"), ("force", "n"), ("torque", "nm"))
+            )
+            for side in FOOT_SIDES
+        ]
+        self._box_cols = [log[f"box_{ax}_m"] for ax in "xyz"]
 
     def _log_kinematics(self, i: int, held) -> None:
         """The kinematics at the log tick (the state before the step) and the kinetics of
@@ -123,11 +152,11 @@ class Recorder:
         m, d = s.model, s.data
         log = self.log
         q = self.qpos[i]
-        for col, a in zip(self._q_cols, s.j_qadr, strict=True):
-            log[col][i] = q[a]
+        for col, a in zip(self._q_arr, s.j_qadr, strict=True):
+            col[i] = q[a]
         r = s.root_qadr
-        for k, ax in enumerate("xyz"):
-            log[f"pelvis_t{ax}_m"][i] = q[r + k]
+        for k, col in enumerate(self._pelvis_cols):
+            col[i] = q[r + k]
         yaw, pitch, roll = euler_zyx(q[r + 3 : r + 7])
         log["pelvis_rotation_rad"][i] = yaw
         log["pelvis_tilt_rad"][i] = pitch
@@ -137,56 +166,69 @@ class Recorder:
         force = np.zeros((2, 3))
         moment = np.zeros((2, 3))
         floor = s.floor_geom
-        for c in range(d.ncon):
-            con = d.contact[c]
-            g1, g2 = int(con.geom1), int(con.geom2)
-            if floor not in (g1, g2):
-                continue
-            other = g2 if g1 == floor else g1
-            for k, geoms in enumerate(self._foot_geoms):
-                if other in geoms:
-                    mujoco.mj_contactForce(m, d, c, self._f6)
-                    f = con.frame.reshape(3, 3).T @ self._f6[:3]  # on geom2, world frame
-                    if other == g1:
-                        f = -f
-                    force[k] += f
-                    moment[k] += np.cross(con.pos, f)
-                    break
-        for k, side in enumerate(FOOT_SIDES):
+        ncon = d.ncon
+        if ncon:
+            con = d.contact
+            g1s, g2s = con.geom1[:ncon].tolist(), con.geom2[:ncon].tolist()
+            foot_of = self._foot_of
+            for c in range(ncon):
+                g1, g2 = g1s[c], g2s[c]
+                if g1 == floor:
+                    other = g2
+                elif g2 == floor:
+                    other = g1
+                else:
+                    continue
+                k = foot_of[other]
+                if k < 0:
+                    continue
+                mujoco.mj_contactForce(m, d, c, self._f6)
+                f = con.frame[c].reshape(3, 3).T @ self._f6[:3]  # on geom2, world frame
+                if other == g1:
+                    f = -f
+                force[k] += f
+                # np.cross(pos, f), the same operations without its overhead
+                p0, p1, p2 = con.pos[c].tolist()
+                f0, f1, f2 = f.tolist()
+                mk = moment[k]
+                mk[0] += p1 * f2 - p2 * f1
+                mk[1] += p2 * f0 - p0 * f2
+                mk[2] += p0 * f1 - p1 * f0
+        for k, (grf, cop, free) in enumerate(self._foot_cols):
             cx, cy, tz = cop_of(force[k], moment[k])
-            for a, ax in enumerate("xyz"):
-                log[f"grf_{side}_{ax}_n"][i] = force[k, a]
-            log[f"cop_{side}_x_m"][i] = cx
-            log[f"cop_{side}_y_m"][i] = cy
-            log[f"cop_{side}_z_m"][i] = 0.0
-            log[f"free_moment_{side}_nm"][i] = tz
+            for a, col in enumerate(grf):
+                col[i] = force[k, a]
+            cop[0][i] = cx
+            cop[1][i] = cy
+            cop[2][i] = 0.0
+            free[i] = tz
         # the held box's load on each hand: its grasp weld's generalised force on the human,
         # as the wrench at the grip point that gives it (the free root makes that unique)
-        for k, side in enumerate(FOOT_SIDES):
+        for k, (point, hforce, htorque) in enumerate(self._hand_cols):
             p = d.site_xpos[s.grip[k]]
-            for a, ax in enumerate("xyz"):
-                log[f"hand_point_{side}_{ax}_m"][i] = p[a]
+            for a in range(3):
+                point[a][i] = p[a]
             w = np.zeros(6)
             if held is not None:
                 r0 = s.coupling_rows + 6 * k
                 qf = s.rows_qfrc(r0, r0 + 6)
-                mujoco.mj_jac(m, d, self._jacp, self._jacr, p, s.hands[k])
-                jac = np.vstack([self._jacp[:, self._rv], self._jacr[:, self._rv]])
-                w = np.linalg.solve(jac.T, qf[self._rv])
-            for a, ax in enumerate("xyz"):
-                log[f"hand_force_{side}_{ax}_n"][i] = w[a]
-                log[f"hand_torque_{side}_{ax}_nm"][i] = w[3 + a]
+                jac6 = self._jac6
+                mujoco.mj_jac(m, d, jac6[:3], jac6[3:], p, s.hands[k])
+                w = np.linalg.solve(jac6[:, self._rv].T, qf[self._rv])
+            for a in range(3):
+                hforce[a][i] = w[a]
+                htorque[a][i] = w[3 + a]
         # the exoskeleton's load on the human through each coupling, the same way
-        for name, r0, rows, site in self._couplings:
+        for r0, rows, site, body, (cforce, cpoint, ctorque) in self._couplings:
             p = d.site_xpos[site]
             qf = s.rows_qfrc(r0, r0 + rows)
-            mujoco.mj_jac(m, d, self._jacp, self._jacr, p, int(m.site_bodyid[site]))
-            jac = np.vstack([self._jacp[:, self._rv], self._jacr[:, self._rv]])
-            w = np.linalg.solve(jac.T, qf[self._rv])
-            for a, ax in enumerate("xyz"):
-                log[f"exo_{name}_force_{ax}_n"][i] = w[a]
-                log[f"exo_{name}_point_{ax}_m"][i] = p[a]
-                log[f"exo_{name}_torque_{ax}_nm"][i] = w[3 + a]
+            jac6 = self._jac6
+            mujoco.mj_jac(m, d, jac6[:3], jac6[3:], p, body)
+            w = np.linalg.solve(jac6[:, self._rv].T, qf[self._rv])
+            for a in range(3):
+                cforce[a][i] = w[a]
+                cpoint[a][i] = p[a]
+                ctorque[a][i] = w[3 + a]
         box = (
             held
             or s.reference.target_at(float(log["time_s"][i]))
@@ -194,8 +236,8 @@ class Recorder:
         )
         if box in s.box_qadr:
             b = s.box_qadr[box]
-            for a, ax in enumerate("xyz"):
-                log[f"box_{ax}_m"][i] = q[b + a]
+            for a, col in enumerate(self._box_cols):
+                col[i] = q[b + a]
             yaw, pitch, roll = euler_zyx(q[b + 3 : b + 7])
             log["box_yaw_rad"][i], log["box_pitch_rad"][i] = yaw, pitch
             log["box_roll_rad"][i] = roll

@@ -13,6 +13,7 @@ import math
 import mujoco
 import numpy as np
 
+from exolift.experiments.biomechanics.muscles import register_muscle_model
 from exolift.experiments.trial.spec import PAYLOADS_KG, TrialSpec
 from exolift.sim.boxes import BoxPlacement, load_catalogue
 from exolift.sim.human import joint_names
@@ -132,11 +133,17 @@ def box_info(placements) -> list[dict]:
     ]
 
 
-def compile_scene(spec: TrialSpec, placements) -> mujoco.MjModel:
+def compile_scene(spec: TrialSpec, placements, *, muscles: bool = False) -> mujoco.MjModel:
     """The trial's model: the scene with a grasp weld per hand and box (off), hand contact
-    spheres that touch only the floor, and the muscles out of the physics."""
+    spheres that touch only the floor, and the muscles out of the physics.
+
+    ``muscles=False`` (the physics model): without the muscle actuators and their tendons
+    (they never act in the trial); ``True``: the same model with them, in a disabled
+    actuator group, for static optimisation on the logged postures (same bodies, joints,
+    geoms and sites; :attr:`Scenario.muscle_model`).
+    """
     scene = SceneConfig(exo=spec.exo, boxes=placements)
-    mspec = build_spec(spec.subject, scene)
+    mspec = build_spec(spec.subject, scene, muscles=muscles)
     mspec.option.timestep = spec.physics_dt_s
     # grasp: a weld between each hand and each box, off until the hands reach the handles
     for p in placements:
@@ -164,6 +171,19 @@ def compile_scene(spec: TrialSpec, placements) -> mujoco.MjModel:
     return model
 
 
+class _MuscleModel:
+    """Compiles, once, the muscled twin of a trial's physics model (holds no reference to it)."""
+
+    def __init__(self, spec: TrialSpec, placements) -> None:
+        self.spec, self.placements = spec, placements
+        self.model: mujoco.MjModel | None = None
+
+    def __call__(self) -> mujoco.MjModel:
+        if self.model is None:
+            self.model = compile_scene(self.spec, self.placements, muscles=True)
+        return self.model
+
+
 class Scenario:
     """The built scene of a :class:`TrialSpec` and its addresses.
 
@@ -177,7 +197,15 @@ class Scenario:
         self.box_info = box_info(self.placements)
         self.model = compile_scene(spec, self.placements)
         self.data = mujoco.MjData(self.model)
+        self._muscles = _MuscleModel(spec, self.placements)
+        register_muscle_model(self.model, self._muscles)
         self._index()
+
+    @property
+    def muscle_model(self) -> mujoco.MjModel:
+        """The scene's model with the muscles (compiled on first use): what static
+        optimisation evaluates the logged postures in (the same qpos and qvel layout)."""
+        return self._muscles()
 
     def _index(self) -> None:
         m = self.model
