@@ -239,6 +239,16 @@ def _existing_ancestor(p: Path) -> Path:
     return Path(p.anchor)
 
 
+def _writable_parent(out, resolved: Path, flag: str) -> Path:
+    """The nearest existing folder above ``resolved``, refused unless exolift can write in it."""
+    base = _existing_ancestor(resolved.parent)
+    if not base.is_dir():
+        raise OutputError(f"{flag} {out}: {base} is a file, not a folder; pass another path")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise OutputError(f"{flag} {out}: cannot write in {base}; pass a folder you can write")
+    return base
+
+
 def check_output(
     out: str | Path,
     *,
@@ -291,11 +301,7 @@ def check_output(
                     f"{flag} {out} exists and was not written by exolift; choose a new folder "
                     "(exolift replaces only its own outputs, with --overwrite)"
                 )
-    base = _existing_ancestor(resolved.parent)
-    if not base.is_dir():
-        raise OutputError(f"{flag} {out}: {base} is a file, not a folder; pass another path")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise OutputError(f"{flag} {out}: cannot write in {base}; pass a folder you can write")
+    base = _writable_parent(out, resolved, flag)
     if size_bytes > 0:
         free = shutil.disk_usage(base).free
         if free < size_bytes:
@@ -332,9 +338,7 @@ def check_output_file(path: str | Path, *, overwrite: bool = False, flag: str = 
                 f"{flag} {path} holds earlier exolift output; pass --overwrite to replace it "
                 "or choose a new file"
             )
-    parent = _existing_ancestor(path.resolve().parent)
-    if not os.access(parent, os.W_OK):
-        raise OutputError(f"{flag} {path}: {parent} is not writable; choose another place")
+    _writable_parent(path, path.resolve(), flag)
     return path
 
 
