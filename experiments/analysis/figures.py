@@ -376,30 +376,46 @@ def _optima(opt: dict) -> tuple[list[dict], list[dict]]:
     return inner, bnd
 
 
-def _plot_optima(ax, opt: dict) -> None:
+def _plot_optima(
+    ax,
+    opt: dict,
+    *,
+    y: str = "payload_kg",
+    labels: tuple[str, str] = (
+        "optimum, interior (dJ_tot/dA = 0)",
+        "optimum at the boundary (no interior zero)",
+    ),
+    inner_size: float = 10,
+    inner_face: str = "white",
+    width: float = 0.5,
+    zorder: float | None = 4,
+) -> None:
+    """The optimum of each payload slice: interior ones as circles, boundary ones as red
+    crosses; ``y`` is the payload key (``payload_kg``, or the normalised ``payload``)."""
     inner, bnd = _optima(opt)
+    z = {} if zorder is None else {"zorder": zorder}
     if inner:
         ax.scatter(
             [r["assistance_opt"] for r in inner],
-            [r["payload_kg"] for r in inner],
-            s=10,
+            [r[y] for r in inner],
+            s=inner_size,
             marker="o",
-            facecolors="white",
+            facecolors=inner_face,
             edgecolors="black",
-            linewidths=0.5,
-            zorder=4,
-            label="optimum, interior (dJ_tot/dA = 0)",
+            linewidths=width,
+            label=labels[0],
+            **z,
         )
     if bnd:
         ax.scatter(
             [r["assistance_opt"] for r in bnd],
-            [r["payload_kg"] for r in bnd],
+            [r[y] for r in bnd],
             s=14,
             marker="x",
             color="red",
             linewidths=0.8,
-            zorder=4,
-            label="optimum at the boundary (no interior zero)",
+            label=labels[1],
+            **z,
         )
 
 
@@ -553,7 +569,6 @@ def gradient_fit(opt: dict, path: str | Path, *, formats: Sequence[str] = FORMAT
     xs = np.linspace(-1.0, 1.0, 200)
     pa = optspace.PAPER
     fit = opt.get("exponential_fit")
-    inner, bnd = _optima(opt)
     paper_label = f"paper: P = {pa['a']:.2f} exp({pa['b']:.1f} A) - {abs(pa['c']):.1f}"
     fit_label = None
     if fit:
@@ -585,27 +600,16 @@ def gradient_fit(opt: dict, path: str | Path, *, formats: Sequence[str] = FORMAT
         ax.set_title("Total objective J_tot with the optimum of each payload")
         _axes_labels(ax)
 
-        if inner:
-            bx.scatter(
-                [r["assistance_opt"] for r in inner],
-                [r["payload"] for r in inner],
-                s=12,
-                marker="o",
-                facecolors="none",
-                edgecolors="black",
-                lw=0.7,
-                label="interior optima (in the fit)",
-            )
-        if bnd:
-            bx.scatter(
-                [r["assistance_opt"] for r in bnd],
-                [r["payload"] for r in bnd],
-                s=14,
-                marker="x",
-                color="red",
-                lw=0.8,
-                label="boundary optima (not in the fit)",
-            )
+        _plot_optima(
+            bx,
+            opt,
+            y="payload",
+            labels=("interior optima (in the fit)", "boundary optima (not in the fit)"),
+            inner_size=12,
+            inner_face="none",
+            width=0.7,
+            zorder=None,
+        )
         bx.plot(xs, _exp(pa, xs), color="#E69F00", ls="--", lw=1.4, label="paper")
         if fit:
             bx.plot(xs, _exp(fit, xs), color="#0072B2", lw=1.4, label="fit (virtual)")
