@@ -540,3 +540,60 @@ def test_workers_auto_is_the_cpus_this_process_may_use(capsys):
         build_parser().parse_args(["campaign", "baseline", "--workers", "two", "--out", "x"])
     assert exc.value.code == 2
     assert "--workers must be a whole number or auto, got 'two'" in capsys.readouterr().err
+
+
+def _simulate_schedule(tasks, workers, pick):
+    """Run ``tasks`` (equal durations) on ``workers`` slots with the ``pick(queue, last,
+    running)`` rule; returns each slot's subjects in the order it ran them."""
+    queue = runner.run_order(tasks)
+    last: list = [None] * workers
+    ran: list[list[int]] = [[] for _ in range(workers)]
+    while queue:  # one round: every slot takes one trial, all finish together
+        running: set[int] = set()
+        for slot in range(workers):
+            if not queue:
+                break
+            t = queue.pop(pick(queue, last[slot], running))
+            running.add(t.subject)
+            last[slot] = t.subject
+            ran[slot].append(t.subject)
+    return ran
+
+
+def test_scheduler_keeps_a_subject_on_one_worker_and_runs_exo_trials_first():
+    d = cp.CampaignDesign(protocol="baseline", subjects=5, seed=3)
+    tasks = cp.plan(d)
+    order = runner.run_order(tasks)
+    assert sorted(t.trial_id for t in order) == sorted(t.trial_id for t in tasks)
+    for s in range(d.subjects):  # within a subject: every exo trial before no_exo
+        conds = [t.condition for t in order if t.subject == s]
+        assert "no_exo" in conds
+        assert conds.index("no_exo") == len(conds) - conds[::-1].count("no_exo")
+    workers = 2
+    ran = _simulate_schedule(tasks, workers, runner.pick_task)
+    assert sum(len(r) for r in ran) == len(tasks)
+    # calibrations paid = distinct (worker, subject) pairs: a subject is split over two
+    # workers only at the end of the campaign, at most workers - 1 times
+    pairs = sum(len(set(r)) for r in ran)
+    assert d.subjects <= pairs <= d.subjects + workers - 1
+    assert max(len(r) for r in ran) - min(len(r) for r in ran) <= 1  # balanced
+    # first-in first-out over the plan (the old queue) splits every subject over both workers
+    fifo = _simulate_schedule(tasks, workers, lambda q, last, running: 0)
+    assert sum(len(set(r)) for r in fifo) == workers * d.subjects
+
+
+def _worker_threads():
+    import os
+
+    import torch
+
+    return os.environ.get("OMP_NUM_THREADS"), torch.get_num_threads(), os.getpid()
+
+
+def test_local_workers_run_one_thread_each_and_honour_their_slot():
+    with LocalBackend(2) as be:
+        a = be.submit(_worker_threads, slot=0).result(timeout=120)
+        b = be.submit(_worker_threads, slot=1).result(timeout=120)
+        a2 = be.submit(_worker_threads, slot=0).result(timeout=120)
+    assert a[:2] == ("1", 1) and b[:2] == ("1", 1)
+    assert a[2] == a2[2] != b[2]  # slot 0 is one process, slot 1 another

@@ -4,10 +4,14 @@ A backend only has to run ``fn(*args)`` somewhere and hand back a
 :class:`concurrent.futures.Future`; everything else (the plan, the trial folders, resume,
 ``campaign.json``, the results) is shared by :mod:`experiments.campaign`. Backends:
 
-* :class:`LocalBackend` (``--backend local``): a :class:`~concurrent.futures.ProcessPoolExecutor`
-  of ``W`` worker processes started with the *spawn* method (forking after a GL context hangs,
-  and spawn gives every trial a fresh interpreter state on any platform). Workers exit when
-  their driver dies (:func:`watch_parent`) and are terminated when it stops on an error.
+* :class:`LocalBackend` (``--backend local``): ``W`` worker processes (one single-process
+  :class:`~concurrent.futures.ProcessPoolExecutor` each, so that the campaign can send a
+  subject's trials to the worker that already holds its calibration) started with the *spawn*
+  method (forking after a GL context hangs, and spawn gives every trial a fresh interpreter
+  state on any platform). Each worker runs one BLAS / OpenMP / torch / llvmpipe thread
+  (:data:`WORKER_THREAD_VARS`): W workers on W cores then do not oversubscribe them, and a
+  trial's numbers do not depend on how many workers ran beside it. Workers exit when their
+  driver dies (:func:`watch_parent`) and are terminated when it stops on an error.
 * :class:`RayBackend` (``--backend ray``, the ``ray`` extra): the same function submitted as a
   Ray remote task (``num_cpus=1``) on a local Ray instance (bound to the loopback address, no
   dashboard) or a cluster (``--ray-address`` or ``RAY_ADDRESS``). Ray is imported only here,
@@ -41,13 +45,21 @@ class BackendError(ExoliftError):
 
 
 class Backend:
-    """An executor of independent calls; use as a context manager."""
+    """An executor of independent calls; use as a context manager.
+
+    ``slots``: whether :meth:`submit` honours ``slot=`` (a call sent to one particular worker,
+    ``0 <= slot < workers``, which then runs nothing else at the same time); backends without
+    slots ignore it.
+    """
 
     name = "abstract"
     ships_files = False
     workers = 1
+    slots = False
 
-    def submit(self, fn: Callable, *args: Any) -> cf.Future:  # pragma: no cover - interface
+    def submit(
+        self, fn: Callable, *args: Any, slot: int | None = None
+    ) -> cf.Future:  # pragma: no cover - interface
         raise NotImplementedError
 
     def shutdown(self, cancel: bool = False) -> None:
@@ -69,7 +81,7 @@ class InProcessBackend(Backend):
         self.workers = max(1, int(workers))
         self.ships_files = ships_files
 
-    def submit(self, fn, *args) -> cf.Future:
+    def submit(self, fn, *args, slot: int | None = None) -> cf.Future:
         fut: cf.Future = cf.Future()
         try:
             fut.set_result(fn(*args))
@@ -116,10 +128,43 @@ def _call_in_worker(fn: Callable, *args: Any):
         _IN_TASK = False
 
 
+#: Environment variables that set a worker's thread pools to one thread: OpenMP (torch's
+#: intra-op pool reads it when torch is first imported), the BLAS libraries, and Mesa's
+#: llvmpipe software rasteriser (its render threads, when EGL has no GPU).
+WORKER_THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    "LP_NUM_THREADS",
+)
+
+
+def pin_threads(n: int = 1) -> None:
+    """Run this process's thread pools with ``n`` threads: the environment for libraries not
+    loaded yet (torch, the GL driver), ``threadpoolctl`` for the BLAS already loaded, and torch
+    itself if it is."""
+    import sys
+
+    for var in WORKER_THREAD_VARS:
+        os.environ[var] = str(n)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(n)
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+        pass
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(n)
+
+
 def worker_init(ppid: int, interval_s: float = 1.0) -> None:
-    """Initializer of a local worker: exit when the driver ``ppid`` dies (a daemon thread
-    running :func:`watch_parent`); SIGTERM / SIGINT during a trial raise, so a trial folder
-    being written is removed, and end an idle worker at once."""
+    """Initializer of a local worker: one thread per pool (:func:`pin_threads`); exit when the
+    driver ``ppid`` dies (a daemon thread running :func:`watch_parent`); SIGTERM / SIGINT
+    during a trial raise, so a trial folder being written is removed, and end an idle worker
+    at once."""
+    pin_threads(1)
     threading.Thread(
         target=watch_parent,
         args=(ppid,),
@@ -132,28 +177,49 @@ def worker_init(ppid: int, interval_s: float = 1.0) -> None:
 
 
 class LocalBackend(Backend):
-    """``workers`` spawned worker processes on this machine; they exit if the driver dies."""
+    """``workers`` spawned worker processes on this machine; they exit if the driver dies.
+
+    ``submit(..., slot=i)`` runs the call on worker ``i`` (one call at a time per worker);
+    without a slot, on the first idle worker (or the least loaded one)."""
 
     name = "local"
+    slots = True
 
     def __init__(self, workers: int = 1) -> None:
         if workers < 1:
             raise BackendError(f"--workers must be at least 1, got {workers}")
         self.workers = int(workers)
-        self._pool = cf.ProcessPoolExecutor(
-            max_workers=self.workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=worker_init,
-            initargs=(os.getpid(),),
-        )
+        ctx = multiprocessing.get_context("spawn")
+        self._pools = [
+            cf.ProcessPoolExecutor(
+                max_workers=1, mp_context=ctx, initializer=worker_init, initargs=(os.getpid(),)
+            )
+            for _ in range(self.workers)
+        ]
+        self._load = [0] * self.workers
 
-    def submit(self, fn, *args) -> cf.Future:
-        return self._pool.submit(_call_in_worker, fn, *args)
+    def submit(self, fn, *args, slot: int | None = None) -> cf.Future:
+        if slot is None:
+            slot = min(range(self.workers), key=self._load.__getitem__)
+        elif not 0 <= slot < self.workers:
+            raise BackendError(f"slot {slot} is not a worker of {self.workers}")
+        self._load[slot] += 1
+        fut = self._pools[slot].submit(_call_in_worker, fn, *args)
+        fut.add_done_callback(lambda _f, s=slot: self._done(s))
+        return fut
+
+    def _done(self, slot: int) -> None:
+        self._load[slot] -= 1
 
     def shutdown(self, cancel: bool = False) -> None:
         if cancel:  # an error or a signal in the driver: stop the running trials too
-            procs = list((getattr(self._pool, "_processes", None) or {}).values())
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            procs = [
+                p
+                for pool in self._pools
+                for p in list((getattr(pool, "_processes", None) or {}).values())
+            ]
+            for pool in self._pools:
+                pool.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 if p.is_alive():
                     p.terminate()
@@ -161,7 +227,8 @@ class LocalBackend(Backend):
                 p.join(timeout=10)
                 if p.is_alive():
                     p.kill()
-        self._pool.shutdown(wait=True, cancel_futures=cancel)
+        for pool in self._pools:
+            pool.shutdown(wait=True, cancel_futures=cancel)
 
 
 def import_ray():
@@ -225,7 +292,7 @@ class RayBackend(Backend):
         self.workers = int(workers) if workers else max(1, cpus)
         self._remote: dict[Callable, Any] = {}
 
-    def submit(self, fn, *args) -> cf.Future:
+    def submit(self, fn, *args, slot: int | None = None) -> cf.Future:
         rf = self._remote.get(fn)
         if rf is None:
             rf = self._ray.remote(num_cpus=1, max_retries=0)(fn)

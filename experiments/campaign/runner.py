@@ -55,6 +55,37 @@ def default_trial_fn(spec, opts):
     return run_trial(spec, opts)
 
 
+def run_order(tasks: list[TrialTask]) -> list[TrialTask]:
+    """The queue: subject by subject (plan order), and within a subject the trials with the
+    exoskeleton before ``no_exo`` (they run the controller cascade too, so they are the longer
+    ones: longest first keeps the short trials for the end of the campaign)."""
+    return sorted(tasks, key=lambda t: (t.subject, t.condition == "no_exo"))
+
+
+def pick_task(queue: list[TrialTask], last_subject: int | None, running: set[int]) -> int:
+    """Index in ``queue`` of the next trial for a worker that last ran ``last_subject``, while
+    the other workers run ``running``'s subjects.
+
+    A worker keeps to its subject (its memoised calibration, ``calibrate_subject``, is then
+    reused); when that subject is done it takes the subject with the most trials left that no
+    other worker has started, and only when none is left helps with the one with the most
+    trials left. So each subject is calibrated by as few workers as the end of the campaign
+    allows, and the load stays balanced. Ties go to plan order."""
+    if last_subject is not None:
+        for i, t in enumerate(queue):
+            if t.subject == last_subject:
+                return i
+    left: dict[int, int] = {}
+    first: dict[int, int] = {}
+    for i, t in enumerate(queue):
+        left[t.subject] = left.get(t.subject, 0) + 1
+        first.setdefault(t.subject, i)
+    fresh = [s for s in left if s not in running]
+    pool = fresh or list(left)
+    best = max(pool, key=lambda s: (left[s], -first[s]))
+    return first[best]
+
+
 def task_spec(task: dict, design: dict):
     """The :class:`TrialSpec` and :class:`TrialOptions` of a planned trial."""
     from exolift.experiments.campaign.cohort import virtual_subject
@@ -249,7 +280,9 @@ def _run_locked(
     import concurrent.futures as cf
 
     in_flight: dict[cf.Future, TrialTask] = {}
-    queue = list(todo)
+    queue = run_order(todo)
+    slot_of: dict[cf.Future, int] = {}
+    last_subject: list[int | None] = [None] * backend.workers
     label = f"campaign {design.protocol} ({len(todo)} trials, {backend.workers} workers)"
     bar_cm = Progress(label, total=max(1, len(todo))) if progress else _NoProgress()
     try:
@@ -260,21 +293,28 @@ def _run_locked(
                     and len(in_flight) < backend.workers
                     and (stop_after is None or finished + len(in_flight) < stop_after)
                 ):
-                    task = queue.pop(0)
+                    busy = set(slot_of.values())
+                    slot = next(i for i in range(backend.workers) if i not in busy)
+                    running = {t.subject for t in in_flight.values()}
+                    task = queue.pop(pick_task(queue, last_subject[slot], running))
+                    last_subject[slot] = task.subject
                     state.set(task.trial_id, status="running", started=_now())
+                    kw = {"slot": slot} if backend.slots else {}
                     try:
                         fut = backend.submit(
-                            execute_trial, task.to_dict(), design_d, dest, trial_fn
+                            execute_trial, task.to_dict(), design_d, dest, trial_fn, **kw
                         )
                     except Exception as exc:  # noqa: BLE001 - e.g. a broken pool
                         fut = cf.Future()
                         fut.set_exception(exc)
                     in_flight[fut] = task
+                    slot_of[fut] = slot
                 if not in_flight:
                     break
                 done, _ = cf.wait(list(in_flight), return_when=cf.FIRST_COMPLETED)
                 for fut in done:
                     task = in_flight.pop(fut)
+                    slot_of.pop(fut)
                     try:
                         res = fut.result()
                         if res["status"] == "done" and res.get("files") is not None:
