@@ -18,7 +18,7 @@ EXTRA = (
 )
 
 
-def main(*, out: Path | None = None) -> int:
+def main(*, out: Path | None = None, campaigns: bool = False, campaign_subjects: int = 12) -> int:
     results = {
         "machine": platform.processor() or platform.machine(),
         "physics": bench_physics.run(),
@@ -50,6 +50,19 @@ def main(*, out: Path | None = None) -> int:
         for k, v in r.items():
             if isinstance(v, int | float):
                 print(f"  {k:34s} {v:12.4g}")
+    if campaigns:
+        from exolift.benchmarks import bench_campaign
+
+        r = bench_campaign.run(subjects=campaign_subjects)
+        results["campaigns"] = r
+        print(f"whole campaigns ({r['subjects']} subjects, local backend):")
+        for protocol in ("baseline", "validation"):
+            c = r[protocol]
+            many = c[f"w{r['workers']}"]
+            print(
+                f"  {protocol:10s} 1 worker {c['w1']['wall_s']:7.0f} s, {r['workers']} workers "
+                f"{many['wall_s']:7.0f} s ({c['speedup']:.2f}x), {many['trials']} trials"
+            )
     if out is not None:
         from exolift.io import write_text_atomic
         from exolift.provenance import provenance

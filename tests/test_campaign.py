@@ -597,3 +597,17 @@ def test_local_workers_run_one_thread_each_and_honour_their_slot():
         a2 = be.submit(_worker_threads, slot=0).result(timeout=120)
     assert a[:2] == ("1", 1) and b[:2] == ("1", 1)
     assert a[2] == a2[2] != b[2]  # slot 0 is one process, slot 1 another
+
+
+@pytest.mark.slow  # four fake campaigns with their analyses: ~75 s
+def test_campaign_benchmark_runs_both_campaigns_whole_on_1_and_n_workers():
+    from exolift.benchmarks import bench_campaign
+
+    r = bench_campaign.run(subjects=2, workers=2, backend_cls=InProcessBackend, trial_fn=fake_trial)
+    n_base = len(cp.plan(cp.CampaignDesign(protocol="baseline", subjects=2)))
+    n_val = len(cp.plan(cp.CampaignDesign(protocol="validation", subjects=2)))
+    assert r["baseline"]["w1"]["trials"] == r["baseline"]["w2"]["trials"] == n_base
+    assert r["validation"]["w2"]["trials"] == n_val and r["validation"]["perception"] == "vision"
+    for c in (r["baseline"], r["validation"]):
+        assert c["w1"]["failed"] == 0 and c["w1"]["analysis_error"] is None
+        assert c["speedup"] == pytest.approx(c["w1"]["wall_s"] / c["w2"]["wall_s"])
