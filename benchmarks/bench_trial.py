@@ -6,6 +6,9 @@ timed on the same compiled model from the same mid-trial state (controls held). 
 closed-loop physics steps per second over raw ones. The trial's physics model has no muscles
 (they never act in the trial; static optimisation evaluates them afterwards): the raw rate of
 the same scene with them (``raw_mj_step_with_muscles_per_s``) is reported beside it.
+
+:func:`human_rate` times the loop with the human's computed torque at 1 kHz against 250 Hz and
+against raw ``mj_step``, interleaved in one process (``human_rate`` in the JSON).
 """
 
 from __future__ import annotations
@@ -32,7 +35,78 @@ def _raw_rate(model, physics, snapshot, trial_data, steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
+def human_rate(*, pairs: int = 3, duration_s: float = 8.0, chunk: int = 100) -> dict:
+    """The closed loop with the human's computed torque at 1 kHz against 250 Hz, and against
+    raw ``mj_step`` of the same model, interleaved: the two trials (the 30 s trial's settings,
+    one lift cycle) and raw steps from the 1 kHz trial's mid-trial state advance together in
+    chunks of ``chunk`` physics steps, so that a load change on the machine hits all three
+    alike; ``pairs`` such runs, medians of the per-run ratios."""
+    from dataclasses import replace
+
+    from exolift.experiments.trial.drives import ControllerDrive, make_drive
+    from exolift.experiments.trial.engine import Trial
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.spec import TrialSpec
+    from exolift.sim.motion import MotionParams
+
+    fast = TrialSpec(
+        protocol="baseline",
+        condition="medium",
+        payload_kg=10.0,
+        motion=MotionParams(cycles=1, duration_s=duration_s),
+        human_control_hz=1000.0,
+    )
+    specs = {"1khz": fast, "250hz": replace(fast, human_control_hz=250.0)}
+    trials = {}
+    for key, spec in specs.items():
+        ctl, _ = make_drive(spec, TrialOptions())
+        trials[key] = Trial(spec, ControllerDrive(ctl))
+    lead = trials["1khz"]
+    lead.start()
+    sink = lead.sink_m
+    m = lead.model
+    snapshot = mujoco.MjData(m)
+    while not lead.done:
+        lead.step()
+        if lead.k == lead.n_steps // 2:
+            mujoco.mj_copyData(snapshot, m, lead.data)
+    raw = mujoco.MjData(m)
+    per_step = {"1khz": [], "250hz": [], "raw": []}
+    for _ in range(pairs):
+        for trial in trials.values():
+            trial.start(sink_m=sink)
+        raw_s, raw_n = 0.0, 0
+        while not lead.done:
+            for trial in trials.values():
+                for _ in range(chunk):
+                    if trial.done:
+                        break
+                    trial.step()
+            mujoco.mj_copyData(raw, m, snapshot)
+            t0 = time.perf_counter()
+            for _ in range(chunk):
+                mujoco.mj_step(m, raw)
+            raw_s += time.perf_counter() - t0
+            raw_n += chunk
+        for key, trial in trials.items():
+            per_step[key].append(trial._wall / trial.k)
+        per_step["raw"].append(raw_s / raw_n)
+    f, s, r = (np.array(per_step[k]) for k in ("1khz", "250hz", "raw"))
+    return {
+        "duration_s": duration_s,
+        "pairs": pairs,
+        "chunk_steps": chunk,
+        "loop_us_per_step_1khz": float(np.median(f) * 1e6),
+        "loop_us_per_step_250hz": float(np.median(s) * 1e6),
+        "raw_us_per_step": float(np.median(r) * 1e6),
+        "cost_1khz_over_250hz": float(np.median(f / s)),
+        "cost_1khz_over_250hz_runs": [float(x) for x in f / s],
+        "closed_loop_1khz_over_raw": float(np.median(r / f)),
+        "closed_loop_250hz_over_raw": float(np.median(r / s)),
+    }
+
+
+def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3) -> dict:
     from exolift.experiments.trial.drives import ControllerDrive, make_drive
     from exolift.experiments.trial.engine import Trial
     from exolift.experiments.trial.options import TrialOptions
@@ -105,6 +179,7 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000) -> dict:
         "frames": int(len(result.log["time_s"])),
         "static_opt_frames_per_s": float(len(result.log["time_s"]) / max(post_s, 1e-9)),
         "finite": bool(np.isfinite(d.qpos).all()),
+        "human_rate": human_rate(pairs=rate_pairs) if rate_pairs else None,
     }
 
 

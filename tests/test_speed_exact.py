@@ -3,7 +3,9 @@
 The fast path (the muscle-free physics model, ``mj_inverseSkip`` after ``mj_step1``, the
 recorder's preallocated buffers) is run against the previous one (the physics model with its
 disabled muscles, the full ``mj_inverse``) on short trials: the logs, the static-optimisation
-activations and the EMG must be bitwise the same.
+activations and the EMG must be bitwise the same. The human's 1 kHz computed torque on
+precomputed reference states and work buffers is run against the per-tick one (a copy of the
+previous code below) the same way.
 """
 
 from __future__ import annotations
@@ -15,12 +17,12 @@ import numpy as np
 import pytest
 
 from exolift.experiments.biomechanics import muscles as muscles_mod
-from exolift.experiments.trial import human_drive, scenario
+from exolift.experiments.trial import engine, human_drive, recorder, scenario
 from exolift.experiments.trial.engine import Trial
 from exolift.experiments.trial.run import run_trial
 from exolift.experiments.trial.spec import TrialSpec
 from exolift.sim.human import muscle_names
-from exolift.sim.motion import MotionParams
+from exolift.sim.motion import MotionParams, coords_to_state
 
 SHORT = MotionParams(cycles=1, duration_s=8.0)
 
@@ -127,3 +129,226 @@ def test_muscle_free_physics_model_and_its_muscled_twin():
     g2, p2 = muscles_mod.muscle_gains(fresh, qpos, qvel)
     assert np.array_equal(g1, g2) and np.array_equal(p1, p2)
     assert muscles_mod.with_muscles(phys) is twin and muscles_mod.with_muscles(twin) is twin
+
+
+# -- the human's computed torque at 1 kHz: precomputed reference, buffers, views (issue 15) --
+
+
+class _PerTickHumanDrive(human_drive.HumanDrive):
+    """The human's control as it was before the precomputed reference states and the work
+    buffers: ``coords_to_state`` at every tick, fancy-index gathers, fresh arrays, the
+    ``efc_type`` check of the constraint rows (and that the fast ``d.ne`` test agrees)."""
+
+    ne_checks: list
+
+    def control(self, k, held, log_now):
+        s = self.scene
+        m, d = s.model, s.data
+        passive = self.lumbar.apply(d)
+        vh, jv = s.human_v, s.j_vadr
+        q_ref, v_ref, acc_ref = coords_to_state(self.c[k], self._cd[k], self._cdd[k])
+        e = np.empty(6 + len(jv))
+        e[:3] = q_ref[:3] - d.qpos[self._rq]
+        quat_err = np.zeros(3)
+        mujoco.mju_subQuat(quat_err, q_ref[3:7], d.qpos[self._rquat])
+        e[3:6] = quat_err
+        e[6:] = q_ref[7:] - d.qpos[s.j_qadr]
+        ed = v_ref - d.qvel[vh]
+        a_full = self.a_full
+        a_full[:] = self.qacc_prev
+        a_full[vh] = acc_ref + self.kp * e + self.kd * ed
+        self.follower_dynamics(a_full, held)
+        d.qacc[:] = a_full
+        mujoco.mj_inverseSkip(m, d, human_drive._SKIP_STAGE, 0)
+        d.nisland = 0
+        tau = d.qfrc_inverse.copy()
+        if not self.guide_all[k]:
+            self.ground_wrench(tau)
+        tj = tau[jv]
+        tj[self._l5_j] += passive
+        tj = np.clip(tj, -s.reserve_lim, s.reserve_lim)
+        d.ctrl[s.reserve] = tj
+        res = tau[self._rv].copy()
+        d.qfrc_applied[self._rv] = res
+        self.residual[:] = res
+        return (res, float(np.sqrt(np.mean(e[6:] ** 2)))) if log_now else None
+
+    def ground_wrench(self, tau):
+        s = self.scene
+        m, d = s.model, s.data
+        jac = self._jfeet
+        for k, site in enumerate(s.soles):
+            mujoco.mj_jacSite(m, d, jac[6 * k : 6 * k + 3], jac[6 * k + 3 : 6 * k + 6], site)
+        rv = self._rv
+        a = jac[:, rv].T * self._wscale
+        _, y, info = human_drive._dposv(a @ a.T, tau[rv], overwrite_a=1)
+        assert info == 0
+        w = a.T @ y * self._wscale
+        tau[s.human_v] -= jac[:, s.human_v].T @ w
+
+    def follower_dynamics(self, a_full, held):
+        s = self.scene
+        m, d = s.model, s.data
+        plan = self._plan(held)
+        if plan.other.size == 0:
+            return
+        self.constrained(held)  # raises unless the rows are the expected equality rows
+        self.ne_checks.append(plan.n_rows == 0 or d.ne == plan.n_rows)
+        other, mask, nr = plan.other, plan.mask, plan.n_rows
+        rhs, sol = np.zeros_like(plan.rhs), np.zeros_like(plan.sol)
+        tau_o = rhs[0]
+        tau_o[other] = d.qfrc_passive[other] - d.qfrc_bias[other]
+        if plan.act.size:
+            tau_o[plan.act_dof] += plan.act_gear * d.ctrl[plan.act]
+        if nr == 0:
+            mujoco.mj_solveM(m, d, sol[:1], rhs[:1])
+            a_full[other] = sol[0, other]
+            return
+        jac = d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)[:nr]
+        np.multiply(jac, mask, out=rhs[1:])
+        mujoco.mj_solveM(m, d, sol, rhs)
+        sol[:, plan.not_mask] = 0.0
+        minv_tau = sol[0, other]
+        jo, minv_jt = rhs[1:, other], sol[1:, other]
+        a_mat = jo @ minv_jt.T
+        a_mat.flat[:: nr + 1] += d.efc_R[:nr]
+        b = d.efc_aref[:nr] - jac[:, s.human_v] @ a_full[s.human_v] - jo @ minv_tau
+        _, f, info = human_drive._dposv(a_mat, b, overwrite_a=1, overwrite_b=1)
+        assert info == 0
+        a_full[other] = minv_tau + minv_jt.T @ f
+
+    def prepare(self, n_steps, sink_m):
+        super().prepare(n_steps, sink_m)
+        ref = self.scene.reference
+        tt = np.minimum(np.arange(n_steps + 1) * self.spec.physics_dt_s, ref.duration_s)
+        self._cd, self._cdd = ref._d1(tt), ref._d2(tt)
+        self.ne_checks = []
+
+
+def _trial_arrays(trial) -> dict[str, np.ndarray]:
+    r = trial.finish()
+    out = {f"log/{k}": np.asarray(v) for k, v in r.log.items()}
+    out.update({"qpos": r.qpos, "qvel": r.qvel, "qacc": r.qacc})
+    out.update({f"tau/{k}": v for k, v in r.joint_torques.items()})
+    out.update({f"res/{k}": np.asarray(v) for k, v in r.residual.items()})
+    out["tracking"] = np.asarray(r.tracking_rmse_rad)
+    return out
+
+
+def test_reference_states_are_coords_to_state_of_every_step():
+    spec = TrialSpec(protocol="baseline", condition="strong", payload_kg=15.0, motion=SHORT)
+    trial = Trial(spec)
+    trial.start(preroll_s=0.0)
+    h = trial.human
+    ref = trial.reference
+    tt = np.minimum(np.arange(trial.n_steps + 1) * spec.physics_dt_s, ref.duration_s)
+    cd, cdd = ref._d1(tt), ref._d2(tt)
+    for k in range(0, trial.n_steps + 1, 3):  # walking, turning, lifting: every third step
+        q, v, a = coords_to_state(h.c[k], cd[k], cdd[k])
+        assert np.array_equal(q, h.q_ref[k]) and np.array_equal(v, h.v_ref[k]), k
+        assert np.array_equal(a, h.acc_ref[k]), k
+
+
+@pytest.mark.parametrize("condition", ["strong", "no_exo"])
+def test_buffered_human_control_is_bitwise_the_per_tick_one(condition, monkeypatch):
+    """The 1 kHz computed torque on precomputed states, views and buffers, against the per-tick
+    one (coords_to_state, gathers, fresh arrays), through a lift with a 15 kg box (grasp,
+    couplings, ground wrench, walking with the feet off): every log column, the state and the
+    torques bitwise; and the constraint rows' count test agrees with the efc_type one."""
+    spec = TrialSpec(protocol="baseline", condition=condition, payload_kg=15.0, motion=SHORT)
+    runs = []
+    for cls in (human_drive.HumanDrive, _PerTickHumanDrive):
+        monkeypatch.setattr(engine, "HumanDrive", cls)
+        trial = Trial(spec)
+        trial.start()
+        while not trial.done:
+            trial.step()
+        assert trial.events.grasp_log  # the box was lifted
+        runs.append((_trial_arrays(trial), trial.human))
+    (a, _), (b, slow) = runs
+    assert slow.ne_checks and all(slow.ne_checks)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+def test_recorder_shortcuts_are_the_numpy_calls_they_replace():
+    """The identities the recorder's fast path relies on: ``sqrt(v.dot(v))`` is
+    ``np.linalg.norm``, a batched ``np.linalg.solve`` solves each 6 x 6 system as alone, a
+    batched frame product is each contact's, the target lookup is ``Reference.target_at``, and
+    the guards' reference error is the one from ``Reference.state_at``."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        v = rng.normal(size=3) * 10.0 ** rng.integers(-3, 4)
+        assert recorder._norm(v) == float(np.linalg.norm(v))
+    jac = rng.normal(size=(7, 6, 47))
+    a = np.stack([j[:, :6].T for j in jac])
+    b = rng.normal(size=(7, 6, 1))
+    batch = np.linalg.solve(a, b)[:, :, 0]
+    for j in range(7):
+        assert np.array_equal(batch[j], np.linalg.solve(jac[j][:, :6].T, b[j, :, 0]))
+    frames = rng.normal(size=(12, 9))
+    f6 = rng.normal(size=(12, 6))
+    fw = np.matmul(frames.reshape(12, 3, 3).transpose(0, 2, 1), f6[:, :3, None])[:, :, 0]
+    for c in range(12):
+        assert np.array_equal(fw[c], frames[c].reshape(3, 3).T @ f6[c, :3])
+    spec = TrialSpec(protocol="baseline", condition="no_exo", payload_kg=15.0, motion=SHORT)
+    trial = Trial(spec)
+    trial.start(preroll_s=0.0)
+    rec = trial.recorder
+    for t in np.linspace(-0.1, trial.reference.duration_s + 0.1, 997):
+        assert rec._target_at(float(t)) == trial.reference.target_at(float(t))
+    # the guards' reference error: the spline alone, as state_at's joint coordinates
+    d = trial.data
+    for t in np.linspace(-0.1, trial.reference.duration_s + 0.1, 61):
+        d.time = float(t)
+        q, _, _ = trial.reference.state_at(d.time)
+        assert np.array_equal(trial.scene.reference_error(), q[7:] - d.qpos[trial.j_qadr])
+
+
+def _model_arrays(model) -> dict[str, np.ndarray]:
+    out = {}
+    for name in dir(model):
+        if name.startswith("_"):
+            continue
+        value = getattr(model, name, None)
+        if isinstance(value, np.ndarray):
+            out[name] = value.copy()
+    return out
+
+
+@pytest.mark.parametrize("protocol", ["baseline", "validation"])
+def test_cached_setup_is_bitwise_a_fresh_one(protocol, monkeypatch):
+    """A subject's second trial takes its reference motion and compiled model from the
+    per-process caches: the same model arrays, reference, boxes and generator state as a
+    fresh build, and its own copies (a trial's changes to its model do not leak)."""
+    kw = dict(payload_kg=15.0, motion=SHORT) if protocol == "baseline" else {}
+    spec = TrialSpec(protocol=protocol, condition="strong", **kw)
+    monkeypatch.setattr(scenario, "caching", False)
+    fresh_rng = np.random.default_rng(spec.seed)
+    fresh = scenario.Scenario(spec, fresh_rng)
+    monkeypatch.setattr(scenario, "caching", True)
+    scenario.clear_caches()
+    first = scenario.Scenario(spec, np.random.default_rng(spec.seed))
+    first.model.geom_contype[:] = 0  # what a trial may do to its model
+    hit_rng = np.random.default_rng(spec.seed)
+    hit = scenario.Scenario(spec, hit_rng)
+    assert len(scenario._REFERENCES) == 1 and len(scenario._MODELS) == 1
+    assert hit.model is not first.model and hit.reference is not first.reference
+    assert hit_rng.bit_generator.state == fresh_rng.bit_generator.state
+    assert hit.placements == fresh.placements and hit.box_info == fresh.box_info
+    a, b = _model_arrays(fresh.model), _model_arrays(hit.model)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+    t = np.linspace(0.0, fresh.reference.duration_s, 501)
+    for x, y in zip(fresh.reference.coords_at(1.3), hit.reference.coords_at(1.3), strict=True):
+        assert np.array_equal(x, y)
+    assert np.array_equal(fresh.reference._spline(t), hit.reference._spline(t))
+    assert np.array_equal(fresh.reference.phases, hit.reference.phases)
+    assert fresh.reference.events == hit.reference.events
+    twin_a, twin_b = _model_arrays(fresh.muscle_model), _model_arrays(hit.muscle_model)
+    for k in twin_a:
+        assert np.array_equal(twin_a[k], twin_b[k], equal_nan=True), k
+    scenario.clear_caches()

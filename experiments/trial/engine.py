@@ -285,7 +285,9 @@ class Trial:
         self.k = 0
         self._wall = 0.0
         self._control_every = int(round(1.0 / (spec.human_control_hz * dt)))
-        self._last_out = (np.zeros(6), 0.0)
+        self._dt = dt
+        # MjData's arrays of fixed size, looked up once (each attribute read builds a view)
+        self._d_qacc, self._warnings = d.qacc, d.warning
 
     def _control_exo(self, t: float) -> None:
         hooks = self._hooks
@@ -297,16 +299,17 @@ class Trial:
 
     def step(self) -> None:
         """One physics step of the closed loop (events, drive, human, log, divergence checks)."""
-        for hook in self._hooks["before_step"]:
+        hooks = self._hooks
+        for hook in hooks["before_step"]:
             hook(self)
         t0 = time.perf_counter()
         m, d = self.model, self.data
         human, rec, events = self.human, self.recorder, self.events
         k = self.k
-        t = k * self.spec.physics_dt_s
+        t = k * self._dt
         if events.play_due(t):
             self.just_released = True
-        walking = bool(human.guide_all[k])
+        walking = human._guide[k]
         if walking != human.feet_off:
             human.set_feet_contacts(not walking)
         mujoco.mj_step1(m, d)
@@ -314,23 +317,24 @@ class Trial:
         self._control_exo(t)
         self.just_released = False
         if k % self._control_every == 0:
-            self._last_out = human.control(k, events.held, True)
+            human.control(k, events.held, False)
         else:  # between the human's updates the passive lumbar tissue still follows the angle
             human.apply_passive()
-        out = (self._last_out[0], human.tracking_error(k)) if log_now else None
         if log_now:
+            # the residual of the latest update of the human's control
+            out = (human.residual, human.tracking_error(k))
             rec.accumulate(out)
             rec.log_state()
         mujoco.mj_step2(m, d)
-        human.qacc_prev[:] = d.qacc
+        human.qacc_prev[:] = self._d_qacc
         if log_now:
             # after step2 the forces and constraint rows are those of the state at time t
             rec.log_tick(t, human.c[k], out, events.held, human.phases[k], self.drive)
-        if k % 50 == 0 or d.warning[_BADQACC].number:
+        if k % 50 == 0 or self._warnings[_BADQACC].number:
             self._check(t)
         self.k += 1
         self._wall += time.perf_counter() - t0
-        for hook in self._hooks["after_step"]:
+        for hook in hooks["after_step"]:
             hook(self)
 
     def _check(self, t: float) -> None:

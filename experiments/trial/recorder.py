@@ -13,7 +13,7 @@ import numpy as np
 
 from exolift.experiments.trial.scenario import GRAVITY, MOMENT_JOINTS, Scenario
 from exolift.experiments.trial.schema import FOOT_SIDES, kinematics_columns
-from exolift.sim.motion import PHASES
+from exolift.sim.motion import PHASES, SAMPLE_HZ
 
 #: The trial's own log columns (the drive's columns follow, see :meth:`Recorder.log_tick`).
 LOG_COLUMNS = (
@@ -39,10 +39,18 @@ LOG_COLUMNS = (
     "cuff_force_r_n",
 )
 
+_ZERO6 = (0.0,) * 6
+
 #: The full kinematics and kinetics (joint coordinates, pelvis pose, ground reactions, hand
 #: loads, box pose: see :func:`exolift.experiments.trial.schema.kinematics_columns`), and the
 #: passive lumbar tissue's moment.
 KINEMATICS_COLUMNS = (*kinematics_columns(), "l5s1_passive_moment_nm")
+
+
+def _norm(v: np.ndarray) -> float:
+    """``float(np.linalg.norm(v))`` of a 1-D float vector, without its wrapper: the same
+    ``sqrt(v.dot(v))``, bitwise."""
+    return math.sqrt(v.dot(v))
 
 
 def euler_zyx(quat: np.ndarray) -> tuple[float, float, float]:
@@ -98,6 +106,14 @@ class Recorder:
         self._track_n = 0
         # the lumbar flexion dof: the passive tissue's force is applied there (qfrc_applied)
         self._l5_v = int(scene.moment_v["l5s1_moment_nm"])
+        # the reserves' saturation test's threshold, and their actuators (a slice when a run)
+        self._reserve_sat = scene.reserve_lim - 1e-9
+        r = scene.reserve
+        consecutive = r.size and np.array_equal(r, np.arange(r[0], r[0] + r.size))
+        self._reserve = slice(int(r[0]), int(r[0]) + r.size) if consecutive else r
+        jv = scene.j_vadr
+        consecutive = jv.size and np.array_equal(jv, np.arange(jv[0], jv[0] + jv.size))
+        self._jv = slice(int(jv[0]), int(jv[0]) + jv.size) if consecutive else jv
 
     def _kin_index(self) -> None:
         s = self.scene
@@ -116,6 +132,7 @@ class Recorder:
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._f6 = np.zeros(6)
+        self._con_f6 = np.zeros((64, 6))  # the contacts' forces of a log tick (grown on demand)
         self._rv = slice(s.root_vadr, s.root_vadr + 6)
         # each coupling: (first row, rows, human site, its body, its columns)
         self._couplings = []
@@ -148,6 +165,10 @@ class Recorder:
             for side in FOOT_SIDES
         ]
         self._box_cols = [log[f"box_{ax}_m"] for ax in "xyz"]
+        # the wrench systems of a log tick (two hands, the couplings), solved in one batch
+        n_sys = 2 + len(self._couplings)
+        self._sys_a = np.zeros((n_sys, 6, 6))
+        self._sys_b = np.zeros((n_sys, 6, 1))
 
     def _log_kinematics(self, i: int, held) -> None:
         """The kinematics at the log tick (the state before the step) and the kinetics of
@@ -167,14 +188,19 @@ class Recorder:
         log["pelvis_list_rad"][i] = roll
         # ground reaction per foot: the floor contacts' forces on the foot, and their moment
         # about the world origin, reduced to a centre of pressure on z = 0 and a free moment
-        force = np.zeros((2, 3))
-        moment = np.zeros((2, 3))
+        # (sums of Python floats in contact order: the same additions as numpy rows')
+        force = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+        moment = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
         floor = s.floor_geom
         ncon = d.ncon
         if ncon:
             con = d.contact
             g1s, g2s = con.geom1[:ncon].tolist(), con.geom2[:ncon].tolist()
             foot_of = self._foot_of
+            f6 = self._con_f6
+            if f6.shape[0] < ncon:
+                f6 = self._con_f6 = np.zeros((2 * ncon, 6))
+            feet = []
             for c in range(ncon):
                 g1, g2 = g1s[c], g2s[c]
                 if g1 == floor:
@@ -186,56 +212,85 @@ class Recorder:
                 k = foot_of[other]
                 if k < 0:
                     continue
-                mujoco.mj_contactForce(m, d, c, self._f6)
-                f = con.frame[c].reshape(3, 3).T @ self._f6[:3]  # on geom2, world frame
-                if other == g1:
-                    f = -f
-                force[k] += f
-                # np.cross(pos, f), the same operations without its overhead
-                p0, p1, p2 = con.pos[c].tolist()
-                f0, f1, f2 = f.tolist()
-                mk = moment[k]
-                mk[0] += p1 * f2 - p2 * f1
-                mk[1] += p2 * f0 - p0 * f2
-                mk[2] += p0 * f1 - p1 * f0
+                mujoco.mj_contactForce(m, d, c, f6[c])
+                feet.append((c, k, other == g1))
+            if feet:
+                # frame.T @ f of every contact in one batched matmul (the same gemv per
+                # contact on the same strided 3 x 3): on geom2, world frame
+                frames_t = con.frame[:ncon].reshape(ncon, 3, 3).transpose(0, 2, 1)
+                fw = np.matmul(frames_t, f6[:ncon, :3, None])[:, :, 0].tolist()
+                poss = con.pos[:ncon].tolist()
+                for c, k, neg in feet:
+                    f0, f1, f2 = fw[c]
+                    if neg:
+                        f0, f1, f2 = -f0, -f1, -f2
+                    fk = force[k]
+                    fk[0] += f0
+                    fk[1] += f1
+                    fk[2] += f2
+                    # np.cross(pos, f), the same operations without its overhead
+                    p0, p1, p2 = poss[c]
+                    mk = moment[k]
+                    mk[0] += p1 * f2 - p2 * f1
+                    mk[1] += p2 * f0 - p0 * f2
+                    mk[2] += p0 * f1 - p1 * f0
         for k, (grf, cop, free) in enumerate(self._foot_cols):
-            cx, cy, tz = cop_of(force[k], moment[k])
+            fk = force[k]
+            cx, cy, tz = cop_of(fk, moment[k])
             for a, col in enumerate(grf):
-                col[i] = force[k, a]
+                col[i] = fk[a]
             cop[0][i] = cx
             cop[1][i] = cy
             cop[2][i] = 0.0
             free[i] = tz
         # the held box's load on each hand: its grasp weld's generalised force on the human,
-        # as the wrench at the grip point that gives it (the free root makes that unique)
+        # as the wrench at the grip point that gives it (the free root makes that unique);
+        # the exoskeleton's load on the human through each coupling, the same way. The 6 x 6
+        # systems are solved in one batched np.linalg.solve (LAPACK dgesv on each, as one
+        # call per system would: bitwise the same)
+        jac = s.efc_jacobian()
+        jac6, sys_a, sys_b = self._jac6, self._sys_a, self._sys_b
+        rv = self._rv
+        n_sys = 0
+        site_xpos = d.site_xpos
+        if held is not None:
+            for k in range(2):
+                r0 = s.coupling_rows + 6 * k
+                qf = s.rows_qfrc(r0, r0 + 6, jac)
+                mujoco.mj_jac(m, d, jac6[:3], jac6[3:], site_xpos[s.grip[k]], s.hands[k])
+                sys_a[n_sys] = jac6[:, rv].T
+                sys_b[n_sys, :, 0] = qf[rv]
+                n_sys += 1
+        for r0, rows, site, body, _ in self._couplings:
+            qf = s.rows_qfrc(r0, r0 + rows, jac)
+            mujoco.mj_jac(m, d, jac6[:3], jac6[3:], site_xpos[site], body)
+            sys_a[n_sys] = jac6[:, rv].T
+            sys_b[n_sys, :, 0] = qf[rv]
+            n_sys += 1
+        wrench = np.linalg.solve(sys_a[:n_sys], sys_b[:n_sys])[:, :, 0].tolist() if n_sys else []
+        j = 0
         for k, (point, hforce, htorque) in enumerate(self._hand_cols):
-            p = d.site_xpos[s.grip[k]]
+            p = site_xpos[s.grip[k]].tolist()
+            if held is not None:
+                w = wrench[j]
+                j += 1
+            else:
+                w = _ZERO6
             for a in range(3):
                 point[a][i] = p[a]
-            w = np.zeros(6)
-            if held is not None:
-                r0 = s.coupling_rows + 6 * k
-                qf = s.rows_qfrc(r0, r0 + 6)
-                jac6 = self._jac6
-                mujoco.mj_jac(m, d, jac6[:3], jac6[3:], p, s.hands[k])
-                w = np.linalg.solve(jac6[:, self._rv].T, qf[self._rv])
-            for a in range(3):
                 hforce[a][i] = w[a]
                 htorque[a][i] = w[3 + a]
-        # the exoskeleton's load on the human through each coupling, the same way
-        for r0, rows, site, body, (cforce, cpoint, ctorque) in self._couplings:
-            p = d.site_xpos[site]
-            qf = s.rows_qfrc(r0, r0 + rows)
-            jac6 = self._jac6
-            mujoco.mj_jac(m, d, jac6[:3], jac6[3:], p, body)
-            w = np.linalg.solve(jac6[:, self._rv].T, qf[self._rv])
+        for _, _, site, _, (cforce, cpoint, ctorque) in self._couplings:
+            p = site_xpos[site].tolist()
+            w = wrench[j]
+            j += 1
             for a in range(3):
                 cforce[a][i] = w[a]
                 cpoint[a][i] = p[a]
                 ctorque[a][i] = w[3 + a]
         box = (
             held
-            or s.reference.target_at(float(log["time_s"][i]))
+            or self._target_at(float(log["time_s"][i]))
             or (s.placements[0].name if s.placements else None)
         )
         if box in s.box_qadr:
@@ -246,6 +301,11 @@ class Recorder:
             log["box_yaw_rad"][i], log["box_pitch_rad"][i] = yaw, pitch
             log["box_roll_rad"][i] = roll
 
+    def _target_at(self, t: float):
+        """``Reference.target_at(t)`` (the same sample index), without np.clip's wrapper."""
+        targets = self.scene.reference.targets
+        return targets[min(max(round(t * SAMPLE_HZ), 0), len(targets) - 1)]
+
     @property
     def full(self) -> bool:
         return self.li >= self.n_log
@@ -253,8 +313,8 @@ class Recorder:
     def accumulate(self, out) -> None:
         """Add one tick's (residual, tracking error) to the running sums."""
         res, err = out
-        f = float(np.linalg.norm(res[:3]))
-        mo = float(np.linalg.norm(res[3:]))
+        f = _norm(res[:3])
+        mo = _norm(res[3:])
         self._res_sq += (f * f, mo * mo)
         self._res_peak[:] = np.maximum(self._res_peak, (f, mo))
         self._res_n += 1
@@ -302,18 +362,18 @@ class Recorder:
             # strap forces: the translational rows of each coupling (world x, y, z components)
             f = d.efc_force
             for key, r0 in s.coupling_force_rows:
-                log[key][i] = float(np.linalg.norm(f[r0 : r0 + 3]))
+                log[key][i] = _norm(f[r0 : r0 + 3])
         log["box_in_hands_kg"][i] = s.box_mass[held] if held else 0.0
         log["hand_load_n"][i] = s.hand_load(held)
         log["lift_phase"][i] = phase
-        log["residual_force_n"][i] = float(np.linalg.norm(res[:3]))
-        log["residual_moment_nm"][i] = float(np.linalg.norm(res[3:]))
+        log["residual_force_n"][i] = _norm(res[:3])
+        log["residual_moment_nm"][i] = _norm(res[3:])
         log["reserve_saturated"][i] = float(
-            np.any(np.abs(d.ctrl[s.reserve]) >= s.reserve_lim - 1e-9)
+            (np.abs(d.ctrl[self._reserve]) >= self._reserve_sat).any()
         )
         log["payload_class_est"][i] = drive.payload_class_est()
         self._log_kinematics(i, held)
-        self.tau_log[i] = d.qfrc_actuator[s.j_vadr]
+        self.tau_log[i] = d.qfrc_actuator[self._jv]
         for k, v in drive.log().items():
             if k not in drive_cols:
                 drive_cols[k] = np.full(len(log["time_s"]), np.nan)

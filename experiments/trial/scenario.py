@@ -8,7 +8,9 @@ the depth the feet sink into the soft floor. It does not step the physics.
 
 from __future__ import annotations
 
+import copy
 import math
+from collections import OrderedDict
 
 import mujoco
 import numpy as np
@@ -117,6 +119,86 @@ def build_reference(spec: TrialSpec, rng: np.random.Generator):
     return ref, placements, hold_hands
 
 
+#: Per-process caches of what a trial's set-up builds identically for every condition of a
+#: subject (issue 15): a campaign worker runs a subject's conditions in turn. Both builds are
+#: deterministic functions of the inputs in their keys, and a hit hands out a copy of the
+#: stored first result (and leaves the trial's generator where the build left it), so a
+#: cached set-up is bitwise a fresh one. ``CACHE_SIZE`` entries each, least recently used out.
+CACHE_SIZE = 4
+_REFERENCES: OrderedDict = OrderedDict()
+_MODELS: OrderedDict = OrderedDict()
+#: Off: every trial builds afresh (for comparisons).
+caching = True
+
+
+def clear_caches() -> None:
+    """Forget the cached references and compiled models."""
+    _REFERENCES.clear()
+    _MODELS.clear()
+
+
+def _lookup(cache: OrderedDict, key, build):
+    if not caching:
+        return build()
+    hit = cache.get(key)
+    if hit is None:
+        hit = cache[key] = build()
+        while len(cache) > CACHE_SIZE:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    return hit
+
+
+def cached_reference(spec: TrialSpec, rng: np.random.Generator):
+    """:func:`build_reference`, from the cache when a trial of the same subject, protocol,
+    payload, box, motion and generator state built it before (a recorded motion file is
+    always read afresh)."""
+    if getattr(spec, "motion_file", None):
+        return build_reference(spec, rng)
+    key = (
+        build_reference,  # (a substituted builder is keyed apart)
+        repr(spec.subject),
+        spec.protocol,
+        spec.box_type,
+        float(spec.payload_kg),
+        float(spec.hold_depth),
+        repr(spec.motion),
+        spec.motion_seed,
+        bool(spec.held_out_boxes),
+        repr(rng.bit_generator.state),
+    )
+
+    def build():
+        out = build_reference(spec, rng)
+        return copy.deepcopy(out), rng.bit_generator.state
+
+    out, state_after = _lookup(_REFERENCES, key, build)
+    rng.bit_generator.state = state_after
+    return copy.deepcopy(out)
+
+
+def cached_model(spec: TrialSpec, placements, *, muscles: bool = False) -> mujoco.MjModel:
+    """A copy of :func:`compile_scene`'s model, compiled once per subject, exoskeleton or
+    not, boxes, time step and muscles (and compiler: a substituted ``compile_scene`` is
+    keyed apart)."""
+    compile_fn = compile_scene
+    key = (
+        compile_fn,
+        repr(spec.subject),
+        bool(spec.exo),
+        repr(tuple(placements)),
+        float(spec.physics_dt_s),
+        bool(muscles),
+    )
+
+    def build():  # called as before, so a substituted compiler's own defaults hold
+        if muscles:
+            return compile_fn(spec, placements, muscles=True)
+        return compile_fn(spec, placements)
+
+    return copy.copy(_lookup(_MODELS, key, build))
+
+
 def box_info(placements) -> list[dict]:
     """The boxes of a trial as ``summary.json`` lists them."""
     catalogue = load_catalogue()
@@ -180,7 +262,7 @@ class _MuscleModel:
 
     def __call__(self) -> mujoco.MjModel:
         if self.model is None:
-            self.model = compile_scene(self.spec, self.placements, muscles=True)
+            self.model = cached_model(self.spec, self.placements, muscles=True)
         return self.model
 
 
@@ -193,9 +275,9 @@ class Scenario:
 
     def __init__(self, spec: TrialSpec, rng: np.random.Generator) -> None:
         self.spec = spec
-        self.reference, self.placements, self.hold_hands = build_reference(spec, rng)
+        self.reference, self.placements, self.hold_hands = cached_reference(spec, rng)
         self.box_info = box_info(self.placements)
-        self.model = compile_scene(spec, self.placements)
+        self.model = cached_model(spec, self.placements)
         self.data = mujoco.MjData(self.model)
         self._muscles = _MuscleModel(spec, self.placements)
         register_muscle_model(self.model, self._muscles)
@@ -287,22 +369,29 @@ class Scenario:
         z = self.data.xmat[self.thorax].reshape(3, 3)[:, 2]
         x = self.data.xmat[self.pelvis].reshape(3, 3)[:, 0]
         fwd = np.array([x[0], x[1], 0.0])
-        n = np.linalg.norm(fwd)
+        n = math.sqrt(fwd.dot(fwd))  # np.linalg.norm(fwd), bitwise, without its wrapper
         fwd = fwd / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
         return math.atan2(float(fwd @ z), float(z[2]))
 
     def reference_error(self) -> np.ndarray:
         """Joint-angle error against the reference at the data's time (rad)."""
-        t = self.data.time
-        q, _, _ = self.reference.state_at(t)
-        return q[7:] - self.data.qpos[self.j_qadr]
+        ref = self.reference
+        # state_at(t)'s joint coordinates are coords_at(t)'s: only the spline itself is needed
+        c = ref._spline(min(max(self.data.time, 0.0), ref.duration_s))
+        return c[5:] - self.data.qpos[self.j_qadr]
 
-    def rows_qfrc(self, start: int, stop: int) -> np.ndarray:
-        """Generalised force of constraint rows ``start:stop`` (J^T f): the couplings' rows
-        come first, a held box's two grasp welds next (see :class:`HumanDrive`)."""
+    def efc_jacobian(self) -> np.ndarray:
+        """The constraint Jacobian (nefc x nv, dense: see compile_scene), a view of the data."""
         m, d = self.model, self.data
-        jac = d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)  # dense (see compile_scene)
-        return jac[start:stop].T @ d.efc_force[start:stop]
+        return d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)
+
+    def rows_qfrc(self, start: int, stop: int, jac: np.ndarray | None = None) -> np.ndarray:
+        """Generalised force of constraint rows ``start:stop`` (J^T f): the couplings' rows
+        come first, a held box's two grasp welds next (see :class:`HumanDrive`). ``jac``: the
+        :meth:`efc_jacobian` of the current rows, when the caller has it."""
+        if jac is None:
+            jac = self.efc_jacobian()
+        return jac[start:stop].T @ self.data.efc_force[start:stop]
 
     def coupling_qfrc(self) -> np.ndarray:
         """The exoskeleton's generalised force on everything, through its couplings."""
