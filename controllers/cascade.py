@@ -59,6 +59,7 @@ from exolift.controllers.law import (
 from exolift.controllers.rates import Rates
 from exolift.controllers.safety import (
     REACTIONS,
+    SS1_TORQUE_RATE_FRACTION,
     FaultLog,
     Monitors,
     SafetyLimits,
@@ -109,7 +110,9 @@ SPEED_RANGE_RAD_S = 30.0
 #: drive is set to (CANopen heartbeat consumer, e.g. maxon EPOS4 class).
 COMMAND_TIMEOUT_S = 0.002
 #: IMU plausibility monitors specific enough to latch the IMU out for the rest of the run.
-LATCHED_IMU_MONITORS = frozenset({"imu_gyro_noise", "imu_gyro_stuck", "imu_accel_stuck"})
+LATCHED_IMU_MONITORS = frozenset(
+    {"imu_gyro_noise", "imu_gyro_stuck", "imu_accel_stuck", "imu_gravity"}
+)
 #: Monitors whose reaction cuts the motor current (REACTIONS ``cut+...``).
 CUT_MONITORS = frozenset({"over_torque", "torque_runaway", "motor_no_current", "loop_overrun"})
 
@@ -241,7 +244,7 @@ class ExoController:
             dt_s=1.0 / self.rates.sea_hz,
             sea=sea_params,
             gains=sea_gains,
-            motor=motor,
+            motor=MotorParams() if motor is None else motor,
             dob="dob" not in abl,
         )
         self.estimator = TrunkEstimator(imu_dt, alpha=COMPLEMENTARY_ALPHA, tau_s=DERIVATIVE_TAU_S)
@@ -253,6 +256,10 @@ class ExoController:
         self._fixed_gain = "payload_gain" in abl
         self._ideal = "sea" in abl
         self._k_spring = self.sea.sea.stiffness_nm_rad
+        #: the Safe Stop 1 ramp of the current (A/s)
+        self._ss1_rate_a = (
+            SS1_TORQUE_RATE_FRACTION * self.limits.max_torque_rate_nm_s / self.sea.motor.ktn
+        )
         self._bound = None
         self.reset()
 
@@ -307,6 +314,11 @@ class ExoController:
         self._cut = False
         self.motor_gain = 1.0
         self._i_sense = 0.0
+        self._load = 0.0
+        self._plant_i = 0.0  # the winding's current (A; ideal hip torque with the sea ablation)
+        self._passive_nm = 0.0  # friction and cogging on the rotor (Nm)
+        self._i_drive = 0.0  # the current the driver is commanded (A), and since when
+        self._t_drive = 0.0
 
     @property
     def faults(self) -> list[dict]:
@@ -405,15 +417,22 @@ class ExoController:
         sea_tick = tick % self._sea_every == 0
         if not (imu_tick or sea_tick or tick % self._mid_every == 0):
             return self.output
+        # the torque the gear transmits (its load-dependent friction): the spring's, as the
+        # plant has it (before any injected sensor fault)
+        self._load = self._k_spring * _finite(defl)
         inj = self.injector
         if inj is not None:
             # the loop overran: no tick runs until it is done; the driver holds the last
-            # current command, and switches the current off once the command has timed out
+            # current command, and stops the current once the command has timed out
             if t < self._hold_until:
-                if t - self._hold_from >= COMMAND_TIMEOUT_S and self.output != 0.0:
-                    # the driver's safe torque off: no current until commands resume (braking
-                    # the rotor instead would turn the SEA into a stiff spring the body deflects)
-                    self.output = self.motor_current = 0.0
+                if t - self._hold_from >= COMMAND_TIMEOUT_S:
+                    # the command timed out: the driver's Safe Stop 1 ramps the current down
+                    # (then safe torque off) until commands resume; on resumption the loop
+                    # restarts from the measured torque (the ideal torque source: off at once)
+                    if self._ideal:
+                        self.output = self._plant_i = 0.0
+                    else:
+                        self._to_plant(self._ss1(t, vel))
                     self._restart = True
                 return self.output
             over = inj.overrun_s(t)
@@ -537,7 +556,8 @@ class ExoController:
         # watchdog's recovery time, so an intermittent fault cannot pulse the motor
         if fired & CUT_MONITORS:
             self._cut_until = t + self.limits.recover_after_s
-        cut = t < self._cut_until
+        # ... and a Safe Stop 1 once started runs to its end (0 current) before a restart
+        cut = t < self._cut_until or (self._cut and self._i_drive != 0.0)
         if self._cut and not cut:
             self._restart = True
         self._cut = cut
@@ -560,30 +580,34 @@ class ExoController:
             self.tau_spring = ref
             self.motor_current = 0.0
             self.dob_estimate = 0.0
-            self.output = ref
+            self.output = self._plant_i = ref
+            self._passive_nm = 0.0
         else:
             sea = self.sea
-            if self._cut:
-                i = sea.open_loop(0.0, 0.0)
+            if self._cut:  # Safe Stop 1: the current ramps to 0, then safe torque off
+                i = self._ss1(t, vel)
                 self.tau_spring = float("nan") if d_use is None else self._k_spring * d_use
             elif d_use is not None:
                 tau_s = self._k_spring * d_use
                 if self.torque_loop is None:
-                    i = sea.step(ref, tau_s, vel)
+                    i = sea.step(ref, tau_s, vel, None, self._load)
                 else:
                     i = self._user_loop_step(ref, tau_s, vel)
                 self.tau_spring = tau_s
             else:
-                i = sea.open_loop(ref, 0.0 if vel is None or not math.isfinite(vel) else vel)
+                i = sea.open_loop(
+                    ref, 0.0 if vel is None or not math.isfinite(vel) else vel, self._load
+                )
                 self.tau_spring = float("nan")
+            if not self._cut:  # the current the driver holds and, on a stop, ramps down
+                self._i_drive, self._t_drive = sea.current, t
             flags = sea.flags
             if flags or self._prev_flags:
                 for bit, name in _LIMIT_BITS:
                     self._fault_log.update(t, "limit", name, bool(flags & bit), i)
                 self._prev_flags = flags
-            self.motor_current = i
+            self._to_plant(i)
             self.dob_estimate = sea.w_hat
-            self.output = i
         self._i_sense = self.output if self.motor_gain > 0.0 else 0.0
         if self.keep_log:
             self._rows.append(
@@ -603,6 +627,44 @@ class ExoController:
                 )
             )
         return self.output
+
+    def _to_plant(self, applied: float) -> None:
+        """Split the loop's torque-equivalent current ``applied`` into what the plant takes:
+        the winding's current (the command less the current sensor's noise; ``exo/motor``'s
+        control) and the passive friction and cogging torque (Nm, on the rotor's dof). The
+        output (logged ``motor_current_a``, the return of :meth:`step`) is the commanded current,
+        within the motor's current, power and speed limits."""
+        motor = self.sea.motor
+        passive = 0.0 if motor.ideal else motor.passive_a
+        i = applied - passive
+        self._plant_i = min(max(i, -motor.imax), motor.imax)  # the drive's (and ctrlrange's)
+        self._passive_nm = passive * motor.ktn
+        self.output = self.motor_current = self.sea.current
+
+    # -- the motor driver's stop ---------------------------------------------------------------
+    def _ss1(self, t: float, vel) -> float:
+        """One tick of the driver's Safe Stop 1 (IEC 61800-5-2 SS1-t: a controlled stop, then
+        safe torque off): the commanded current ramps to 0 at :data:`SS1_TORQUE_RATE_FRACTION`
+        of the torque-rate limit and stays there. A step to 0 would release the spring against
+        the free rotor (it rings through zero at ``tau_s sqrt(K/J)``, ~1,500 Nm/s from 20 Nm);
+        a ramp of rate ``r`` keeps the spring torque's rate within ``[-2r, 0]`` and leaves a
+        swing of at most ``2r/sqrt(K/J)`` (docs/controllers.md, "Safe Stop 1"). Returns the
+        current for the plant's actuator (the motor model's limits and non-idealities act)."""
+        sea = self.sea
+        motor = sea.motor
+        w = _finite(vel)
+        dt = max(0.0, t - self._t_drive)
+        self._t_drive = t
+        step = self._ss1_rate_a * dt
+        i = self._i_drive
+        i = 0.0 if not math.isfinite(i) or abs(i) <= step else i - math.copysign(step, i)
+        if not motor.ideal:
+            motor.advance(w, dt)
+        i, flags = motor.limit(i, w)
+        self._i_drive = i
+        sea.current, sea.flags, sea.w_hat = i, flags, 0.0
+        sea.applied = a = motor.apply(i, w, w * dt, self._load)
+        return a
 
     # -- user controllers --------------------------------------------------------------------
     def _loop_reset(self, tau0: float) -> None:
@@ -650,9 +712,9 @@ class ExoController:
         sea.u_prev = i * motor.ktn
         sea.w_hat = 0.0
         if flags & NON_FINITE:
-            sea.applied = 0.0
+            sea.applied = motor.passive_a = 0.0
             return 0.0
-        sea.applied = a = motor.apply(i, vel, vel * sea.dt)
+        sea.applied = a = motor.apply(i, vel, vel * sea.dt, self._load)
         return a
 
     # -- MuJoCo ------------------------------------------------------------------------------
@@ -664,6 +726,7 @@ class ExoController:
         def sadr(name):
             return int(model.sensor_adr[model.sensor(prefix + name).id])
 
+        self._motor_dof = int(model.joint(prefix + "motor").dofadr[0])
         self._bound = (
             model,
             sadr("imu_gyro"),
@@ -684,7 +747,8 @@ class ExoController:
 
     def step_mujoco(self, model, data) -> float:
         """One physics step from ``data.sensordata``; writes ``data.ctrl`` of ``exo/motor`` (or
-        ``exo/ideal_hip_l/r`` with the ``sea`` ablation). Call before ``mj_step``."""
+        ``exo/ideal_hip_l/r`` with the ``sea`` ablation) and the rotor's friction and cogging
+        torque into ``data.qfrc_applied`` of the ``motor`` dof. Call before ``mj_step``."""
         if self._bound is None or self._bound[0] is not model:
             self.bind(model)
         _, g, a, dfl, v, am, al, ar = self._bound
@@ -704,12 +768,15 @@ class ExoController:
         out = self._step(data.time, gyro, accel, sd[dfl].item(), sd[v].item(), None, None, qm, ql)
         ctrl = data.ctrl
         # the motor delivers motor_gain of the torque commanded (1 unless a motor fault)
-        act = out if self.motor_gain == 1.0 else out * self.motor_gain
+        # the winding's current (off by the current sensor's noise), and the rotor's friction
+        # and cogging, which act whatever the winding delivers
+        act = self._plant_i if self.motor_gain == 1.0 else self._plant_i * self.motor_gain
         if self._ideal:
             ctrl[al] = ctrl[ar] = 0.5 * act
             ctrl[am] = 0.0
         else:
             ctrl[am] = act
+            data.qfrc_applied[self._motor_dof] = self._passive_nm
         return out
 
     # -- records -----------------------------------------------------------------------------
@@ -784,6 +851,15 @@ def _check_user(obj, proto, what: str, method: str) -> None:
             f"{what}={type(obj).__name__} is not a {proto.__name__}: it needs {method}() "
             "(controllers/interface.py)"
         )
+
+
+def _finite(vel) -> float:
+    """A reading (a number or its first element) as a finite float (0 if none or not finite)."""
+    try:
+        w = float(vel[0]) if hasattr(vel, "__len__") else float(vel)
+    except (TypeError, ValueError, IndexError):
+        return 0.0
+    return w if math.isfinite(w) else 0.0
 
 
 def _link(left, right):

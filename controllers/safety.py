@@ -199,6 +199,7 @@ REACTIONS = {
     "imu_gyro_stuck": "ramp_down",
     "imu_accel_stuck": "ramp_down",
     "imu_bias": "ramp_down",
+    "imu_gravity": "ramp_down",
     "imu_gyro_noise": "ramp_down",
     "sea_sensor": "redundant+ramp_down",
     "sea_encoder_stuck": "redundant+ramp_down",
@@ -228,6 +229,19 @@ IMU_RESIDUAL_RAD = 0.25
 #: GYRO_NOISE_SAMPLES samples above GYRO_NOISE_RAD_S means noise or a fault on the gyro (the
 #: model's own white noise gives ~0.004 rad/s; nominal trials peak at the figure logged in
 #: ``stats["gyro_second_difference_rad_s"]``)
+#: Gravity plausibility against the hip encoders: the trunk pitch from the accelerometer
+#: (``atan2(-a_x, a_z)``, flexion > 0) plus the hip links' mean angle (flexion < 0) is the
+#: thigh's pitch, which a person can only have within [-135, +45] deg (forward < 0): hip
+#: flexion 120 deg and extension 30 deg (AAOS range of motion, Greene & Heckman 1994, "The
+#: Clinical Measurement of Joint Motion") plus 15 deg of pelvic tilt. A sign-flipped (or
+#: otherwise turned) gravity vector adds 180 deg, i.e. lands in the complement [45, 225]: the
+#: check separates it for every reachable posture. Nominal lifts: [-29, +7] deg.
+#: The check needs a gravity vector to judge: the sagittal specific force at least 0.5 g (body
+#: accelerations in lifting stay within ~0.3 g; below it, as on a bench without gravity, the
+#: tilt is meaningless and the check is skipped).
+GRAVITY_MIN_M_S2 = 0.5 * 9.81
+THIGH_PITCH_CENTRE_RAD = math.radians(-45.0)
+THIGH_PITCH_HALF_RANGE_RAD = math.radians(90.0)
 GYRO_NOISE_SAMPLES = 8
 GYRO_NOISE_RAD_S = 0.3
 OVER_TORQUE_FACTOR = 1.1  # measured spring torque beyond 1.1 x max_torque_nm
@@ -238,6 +252,15 @@ DERATE_RATIO = 0.4  # DOB estimate beyond 30 % of the motor torque, for DERATE_T
 DERATE_TIME_S = 0.1
 NO_CURRENT_TICKS = 5
 OVERRUN_FACTOR = 1.5  # a SEA tick later than 1.5 periods after the previous one
+#: Safe Stop 1 (IEC 61800-5-2 SS1-t: a controlled stop, then safe torque off), the reaction of
+#: a cut and of the motor driver's command timeout: the current ramps to 0 at this fraction of
+#: ``max_torque_rate_nm_s``. Closed form, not tuned: the spring and the free rotor are an
+#: (all but) undamped second-order pair, ``tau_s'' = w0^2 (tau_m - tau_s)``; a ramp of
+#: ``tau_m`` at rate ``-r`` gives ``tau_s' = -r (1 - cos w0 t)`` in ``[-2r, 0]`` and, once
+#: at 0, a free swing of amplitude <= ``2r / w0`` whose rate is <= ``2r``: at half the limit
+#: the spring torque neither rises nor falls faster than the limit. (A step to 0 rings the
+#: spring through zero at ``tau_s w0``: ~1,500 Nm/s from 20 Nm, w0 = 76 rad/s.)
+SS1_TORQUE_RATE_FRACTION = 0.5
 
 
 class Monitors:
@@ -307,6 +330,12 @@ class Monitors:
                     out.add("imu_gyro_noise")
         self._integ += gy * self.imu_dt
         tilt = m.atan2(-a[0], a[2])
+        if link is not None and a[0] * a[0] + a[2] * a[2] >= GRAVITY_MIN_M_S2**2:
+            # the thigh's pitch that the accelerometer's gravity and the hip encoders imply
+            phi = tilt + link - THIGH_PITCH_CENTRE_RAD
+            phi = (phi + m.pi) % (2 * m.pi) - m.pi
+            if abs(phi) > THIGH_PITCH_HALF_RANGE_RAD:
+                out.add("imu_gravity")
         self._hist.append((self._integ, tilt))
         if len(self._hist) > self._win:
             i0, t0 = self._hist[0]

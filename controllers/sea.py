@@ -36,6 +36,7 @@ from exolift.sim.exo import (
     CURRENT_NOISE_A,
     GEAR_BACKLASH_RAD,
     GEAR_COULOMB_FRICTION_NM,
+    GEAR_LOAD_FRICTION,
     GEAR_RATIO,
     MAX_CURRENT_A,
     MAX_MOTOR_SPEED_RAD_S,
@@ -67,11 +68,18 @@ LIMIT_NAMES = {
 #: it the friction is a stiff damper (Tc / this), so an explicit 1 kHz step does not chatter.
 FRICTION_ZERO_SPEED_RAD_S = 0.05
 
+#: The regularised Coulomb friction is a damper of slope ``Tc / w0`` within ``+-w0``; an
+#: explicit step of it at the loop period ``dt`` on the output inertia ``J`` is stable without
+#: overshoot for a slope up to ``J / dt``: ``w0`` widens to ``Tc dt / (this J)`` where the
+#: (load-dependent) friction is large, so the slope stays at this fraction of ``J / dt``.
+FRICTION_MAX_SLOPE_FRACTION = 0.5
+
 #: MotorParams fields of the non-idealities (all zero: the ideal actuator).
 NON_IDEAL_FIELDS = (
     "coulomb_friction_nm",
     "viscous_friction_nms_rad",
     "gear_coulomb_friction_nm",
+    "gear_load_friction",
     "cogging_nm",
     "motor_encoder_counts",
     "sea_encoder_counts",
@@ -83,12 +91,14 @@ NON_IDEAL_FIELDS = (
 @dataclass(frozen=True)
 class MotorParams:
     """The RMD-L-5015-class motor with the D-SEA reduction (sim/exo.py's constants), and its
-    non-idealities: each 0 switches it off, and all are off by default (the ideal actuator,
-    :meth:`ideal`); :meth:`class_values` sets them to the class values of sim/exo.py (sources
-    there):
+    non-idealities: each 0 switches it off; all are on by default at the class values of
+    sim/exo.py (sources there; :meth:`class_values` is the same), :meth:`ideal` is the actuator
+    without them:
 
     * ``coulomb_friction_nm``, ``viscous_friction_nms_rad``: rotor-side friction, reflected
       to the output as ``N Tc`` and ``N^2 b``; ``gear_coulomb_friction_nm`` at the gear output;
+    * ``gear_load_friction``: the gearhead's load-dependent (tooth-mesh) friction, ``mu |tau_s|``
+      at the output (``mu`` < 1; from the gearhead's efficiency, sim/exo.py);
     * ``cogging_nm``: rotor-side cogging ``A sin(n phi)``, ``n = cogging_periods_per_rev``
       periods per rotor revolution (``N A`` at the output);
     * ``motor_encoder_counts`` (per rotor revolution; the speed is counts differenced per tick)
@@ -105,17 +115,19 @@ class MotorParams:
     max_current_a: float = MAX_CURRENT_A
     max_rotor_speed_rad_s: float = MAX_MOTOR_SPEED_RAD_S
     rated_power_w: float = RATED_POWER_W
-    # off by default (see docs/controllers.md, "Actuator non-idealities"): class_values() on
-    coulomb_friction_nm: float = 0.0
-    viscous_friction_nms_rad: float = 0.0
-    gear_coulomb_friction_nm: float = 0.0
-    cogging_nm: float = 0.0
+    # on by default at the class values (a real device has them; docs/controllers.md,
+    # "Actuator non-idealities"); ideal() switches them off
+    coulomb_friction_nm: float = MOTOR_COULOMB_FRICTION_NM
+    viscous_friction_nms_rad: float = MOTOR_VISCOUS_FRICTION_NMS_RAD
+    gear_coulomb_friction_nm: float = GEAR_COULOMB_FRICTION_NM
+    gear_load_friction: float = GEAR_LOAD_FRICTION
+    cogging_nm: float = MOTOR_COGGING_NM
     cogging_periods_per_rev: int = MOTOR_COGGING_PERIODS_PER_REV
-    motor_encoder_counts: int = 0
-    sea_encoder_counts: int = 0
-    current_noise_a: float = 0.0
+    motor_encoder_counts: int = MOTOR_ENCODER_COUNTS
+    sea_encoder_counts: int = SEA_ENCODER_COUNTS
+    current_noise_a: float = CURRENT_NOISE_A
     noise_seed: int = 0
-    backlash_rad: float = 0.0
+    backlash_rad: float = GEAR_BACKLASH_RAD
 
     def __post_init__(self) -> None:
         from exolift.errors import ExoliftError
@@ -129,6 +141,11 @@ class MotorParams:
                 "MotorParams.backlash_rad is not modelled (the plant has no rotor degree of "
                 "freedom apart from the gear output); leave it 0"
             )
+        if self.gear_load_friction >= 1.0:
+            raise ExoliftError(
+                f"MotorParams.gear_load_friction={self.gear_load_friction!r} must be < 1 "
+                "(a fraction of the transmitted torque; 1/efficiency - 1)"
+            )
         if self.cogging_nm and self.cogging_periods_per_rev < 1:
             raise ExoliftError("MotorParams.cogging_periods_per_rev must be >= 1 with cogging")
 
@@ -140,6 +157,7 @@ class MotorParams:
                 "coulomb_friction_nm": MOTOR_COULOMB_FRICTION_NM,
                 "viscous_friction_nms_rad": MOTOR_VISCOUS_FRICTION_NMS_RAD,
                 "gear_coulomb_friction_nm": GEAR_COULOMB_FRICTION_NM,
+                "gear_load_friction": GEAR_LOAD_FRICTION,
                 "cogging_nm": MOTOR_COGGING_NM,
                 "cogging_periods_per_rev": MOTOR_COGGING_PERIODS_PER_REV,
                 "motor_encoder_counts": MOTOR_ENCODER_COUNTS,
@@ -213,6 +231,8 @@ class MotorModel:
         "ideal",
         "tc_out",
         "b_out",
+        "mu_load",
+        "slope_max",
         "cog_out",
         "cog_n_out",
         "motor_step_out",
@@ -223,12 +243,18 @@ class MotorModel:
         "_counts_prev",
         "_noise_prev",
         "_omega_prev",
+        "passive_a",
     )
 
     def __init__(
-        self, params: MotorParams | None = None, rng: int | np.random.Generator | None = None
+        self,
+        params: MotorParams | None = None,
+        rng: int | np.random.Generator | None = None,
+        dt_s: float = 0.001,
     ) -> None:
         self.p = p = params or MotorParams()
+        # the steepest friction slope an explicit step at dt_s takes (Nm s/rad, output)
+        self.slope_max = FRICTION_MAX_SLOPE_FRACTION * ROTOR_INERTIA_KG_M2 * p.gear_ratio**2 / dt_s
         self.ktn = p.torque_per_amp
         self.imax = p.max_current_a
         self.wmax_out = p.max_rotor_speed_rad_s / p.gear_ratio
@@ -236,6 +262,7 @@ class MotorModel:
         self.ideal = p.is_ideal
         self.tc_out = p.coulomb_out_nm
         self.b_out = p.viscous_out_nms_rad
+        self.mu_load = p.gear_load_friction
         self.cog_out = p.gear_ratio * p.cogging_nm  # amplitude at the output (Nm)
         self.cog_n_out = p.gear_ratio * p.cogging_periods_per_rev  # periods per output rad*2pi
         # quantisation steps: the motor encoder's at the output, the spring encoder's
@@ -257,15 +284,22 @@ class MotorModel:
         self._counts_prev = 0.0
         self._noise_prev = 0.0
         self._omega_prev = 0.0
+        self.passive_a = 0.0
 
     # -- the non-idealities, each a pure function of its inputs ------------------------------
-    def friction_torque(self, omega_out: float) -> float:
-        """Friction torque at the gear output (Nm) for output speed ``omega_out`` (rad/s):
-        ``-(Tc_out sgn(omega) + b_out omega)``, ``Tc_out = N Tc + Tc_gear``,
-        ``b_out = N^2 b``; ``sgn`` is linear within +-FRICTION_ZERO_SPEED_RAD_S."""
-        x = omega_out / FRICTION_ZERO_SPEED_RAD_S
+    def friction_torque(self, omega_out: float, load_nm: float = 0.0) -> float:
+        """Friction torque at the gear output (Nm) for output speed ``omega_out`` (rad/s) and
+        the torque the gear transmits ``load_nm`` (the spring torque):
+        ``-((Tc_out + mu |load|) sgn(omega) + b_out omega)``, ``Tc_out = N Tc + Tc_gear``,
+        ``b_out = N^2 b``; ``sgn`` is linear within +-FRICTION_ZERO_SPEED_RAD_S (wider where the
+        friction is large: FRICTION_MAX_SLOPE_FRACTION)."""
+        tc = self.tc_out
+        if self.mu_load and math.isfinite(load_nm):
+            tc += self.mu_load * abs(load_nm)
+        w0 = max(FRICTION_ZERO_SPEED_RAD_S, tc / self.slope_max)
+        x = omega_out / w0
         sgn = 1.0 if x >= 1.0 else (-1.0 if x <= -1.0 else x)
-        return -(self.tc_out * sgn + self.b_out * omega_out)
+        return -(tc * sgn + self.b_out * omega_out)
 
     def cogging_torque(self, angle_out: float, delta_out: float = 0.0) -> float:
         """Cogging torque at the output (Nm), ``N A sin(n N angle_out)`` (``n`` periods per
@@ -301,11 +335,13 @@ class MotorModel:
         self._counts_prev = c
         return w if math.isfinite(omega_out) else omega_out
 
-    def apply(self, i_cmd: float, omega_out: float, delta_out: float = 0.0) -> float:
+    def apply(
+        self, i_cmd: float, omega_out: float, delta_out: float = 0.0, load_nm: float = 0.0
+    ) -> float:
         """The torque-equivalent current the plant's actuator takes for commanded current
         ``i_cmd``: the delivered current (off by the previous tick's sensor noise) plus
-        (friction + cogging over ``[angle, angle + delta_out]``) / (Kt N), within +-max
-        current."""
+        (friction at the gear load ``load_nm`` + cogging over ``[angle, angle + delta_out]``)
+        / (Kt N), within +-max current."""
         if self.ideal:
             return i_cmd
         i = i_cmd - self._noise_prev
@@ -313,8 +349,9 @@ class MotorModel:
             self._noise_prev = float(self.rng.normal(0.0, self.p.current_noise_a))
         tau = self.cogging_torque(self.angle_out, delta_out)
         if math.isfinite(omega_out):
-            tau += self.friction_torque(omega_out)
-        i += tau / self.ktn
+            tau += self.friction_torque(omega_out, load_nm)
+        self.passive_a = tau / self.ktn  # the mechanical part (acts without winding current)
+        i += self.passive_a
         return min(max(i, -self.imax), self.imax)
 
     def limit(self, i_cmd: float, omega_out: float) -> tuple[float, int]:
@@ -411,7 +448,11 @@ class SeaGains:
 
 
 class SeaController:
-    """PID (+ DOB) on the spring torque, commanding motor current at period ``dt_s``."""
+    """PID (+ DOB) on the spring torque, commanding motor current at period ``dt_s``.
+
+    ``motor``: the actuator's :class:`MotorParams`; None (the loop on its own: the bench and
+    the design figures) is :meth:`MotorParams.ideal`; the device's cascade passes
+    ``MotorParams()``, the class values."""
 
     def __init__(
         self,
@@ -426,7 +467,9 @@ class SeaController:
         self.dt = float(dt_s)
         self.sea = sea or SeaParams()
         self.gains = gains or SeaGains()
-        self.motor = MotorModel(motor, rng)
+        # the loop on its own (the bench, the design figures) drives the ideal actuator unless
+        # given one; the device (controllers/cascade.py) gives MotorParams(), the class values
+        self.motor = MotorModel(MotorParams.ideal() if motor is None else motor, rng, self.dt)
         self.dob = bool(dob)
         g, s = self.gains, self.sea
         wd = 2 * math.pi * g.d_cutoff_hz
@@ -457,7 +500,12 @@ class SeaController:
         self.flags = 0
 
     def step(
-        self, tau_ref: float, tau_s: float, omega_out: float, angle_out: float | None = None
+        self,
+        tau_ref: float,
+        tau_s: float,
+        omega_out: float,
+        angle_out: float | None = None,
+        load_nm: float | None = None,
     ) -> float:
         """One loop tick: reference and true spring torque (Nm), output speed (rad/s) and,
         when known, output angle (rad; else integrated from the speed) -> the current for the
@@ -467,10 +515,13 @@ class SeaController:
         return is the commanded current (``self.current``, after the limits) as the actuator
         delivers it: with current noise, friction and cogging as torque-equivalent current
         (``self.applied``; equal to ``self.current`` with :meth:`MotorParams.ideal`).
-        ``self.w_hat`` is the DOB estimate (Nm), ``self.flags`` the motor limits hit."""
+        ``self.w_hat`` is the DOB estimate (Nm), ``self.flags`` the motor limits hit.
+        ``load_nm``: the torque the gear transmits, for its load-dependent friction (default
+        ``tau_s``, the true spring torque)."""
         g = self.gains
         motor = self.motor
         omega_true = omega_out
+        load = tau_s if load_nm is None else load_nm
         if not motor.ideal:
             tau_s = motor.sense_spring_torque(tau_s, self.sea.stiffness_nm_rad)
             omega_out = motor.advance(omega_out, self.dt, angle_out)
@@ -486,15 +537,16 @@ class SeaController:
         if flags & NON_FINITE:  # a state blew up (non-finite input): start the loop afresh
             self.reset(tau_s if math.isfinite(tau_s) else 0.0, actuator=False)
             self.current, self.flags = 0.0, flags
+            motor.passive_a = 0.0
             return 0.0
         if not flags or e * u < 0.0:  # conditional integration (anti-windup)
             self.integral += e * self.dt
         self.u_prev = i * ktn
         self.current, self.flags = i, flags
-        self.applied = a = motor.apply(i, omega_true, omega_true * self.dt)
+        self.applied = a = motor.apply(i, omega_true, omega_true * self.dt, load)
         return a
 
-    def open_loop(self, tau_ref: float, omega_out: float) -> float:
+    def open_loop(self, tau_ref: float, omega_out: float, load_nm: float = 0.0) -> float:
         """Feed-forward current only (used when the spring torque cannot be trusted); resets
         the loop's states (the actuator's non-idealities still act)."""
         self.reset(actuator=False)
@@ -502,7 +554,7 @@ class SeaController:
         omega_meas = omega_out if motor.ideal else motor.advance(omega_out, self.dt)
         i, flags = motor.limit(tau_ref / motor.ktn, omega_meas)
         self.current, self.flags = i, flags
-        self.applied = a = motor.apply(i, omega_out, omega_out * self.dt)
+        self.applied = a = motor.apply(i, omega_out, omega_out * self.dt, load_nm)
         return a
 
     def parameters(self) -> dict:

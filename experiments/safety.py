@@ -47,6 +47,7 @@ VALUES = {
 }
 QUICK = (
     ("sea_encoder", "sign_flip"),
+    ("imu_accel", "sign_flip"),
     ("sea_encoder", "stuck"),
     ("sea_encoder", "offset"),
     ("imu_gyro", "stuck"),
@@ -68,7 +69,45 @@ COLUMNS = (
     "peak_rate_nm_s",
     "peak_rise_rate_nm_s",
     "completed",
+    "exception",
 )
+
+#: Faults whose delivered torque cannot physically stay within the rate limit, with the cause
+#: (docs/controllers.md, "Safe Stop 1 and the open winding"); :func:`release_rate_bound_nm_s`
+#: is the closed form of the bound.
+EXCEPTIONS = {
+    ("motor", "derate"): (
+        "a step loss of 70 % of the torque constant: the motor delivers 30 % of its torque at "
+        "once (at most 0.3 x 12 A x 3.6 Nm/A = 13 Nm), so the spring releases the rest against "
+        "the rotor and rings; the loop, current-saturated at a third of its gain, cannot damp "
+        "the rebound before the derate is detected; bounded by (1 - g) tau0 sqrt(K/J)"
+    ),
+    ("motor", "disconnect"): (
+        "open winding: no current can flow, so no controlled stop (SS1) and no phase-short "
+        "braking is possible; the spring releases its torque at the fault against the free "
+        "rotor and rings through zero at up to tau0 sqrt(K/J), damped only by the gear friction"
+    ),
+}
+
+
+def release_rate_bound_nm_s(tau0_nm: float, kept: float = 0.0) -> float:
+    """Peak rate (Nm/s) of the spring when the motor's torque steps from holding ``tau0_nm`` to
+    ``kept`` of it (0: an open winding, ``g``: a derate to ``g``): the released
+    ``(1 - kept) tau0`` rings against the rotor at ``w0 = sqrt(K / J)``, rate up to
+    ``(1 - kept) tau0 w0`` (undamped; friction and the loop only lower it)."""
+    import math
+
+    from exolift.controllers.sea import SeaParams
+
+    p = SeaParams()
+    return (1.0 - kept) * abs(tau0_nm) * math.sqrt(p.stiffness_nm_rad / p.inertia_kg_m2)
+
+
+def _kept(r: dict) -> float:
+    """The fraction of the motor's torque a fault leaves (for the release bound)."""
+    if r["target"] == "motor" and r["kind"] == "derate":
+        return max(0.0, min(1.0, r["value"]))
+    return 0.0
 
 
 def all_faults() -> list[tuple[str, str]]:
@@ -107,6 +146,7 @@ def run_fault(fault: FaultSpec | None) -> dict:
     if fault is not None:
         row.update(fault.as_dict())
         row["kind"] = fault.kind
+        row["exception"] = EXCEPTIONS.get((fault.target, fault.kind))
     try:
         run = run_trial(spec, opts)
     except Exception as exc:  # a fault that breaks the trial is a finding, not a crash
@@ -137,6 +177,7 @@ def run_fault(fault: FaultSpec | None) -> dict:
         reverse_torque_nm=float(max(0.0, -np.min(tau[w]))),
         peak_rate_nm_s=float(np.max(rate[wr])) if wr.any() else 0.0,
         peak_rise_rate_nm_s=float(max(0.0, np.max(rise[wr]))) if wr.any() else 0.0,
+        torque_at_start_nm=float(tau[w][0]) if w.any() else None,
         completed=True,
         faults=faults,
     )
@@ -165,6 +206,7 @@ def table(rows: list[dict]):
         "reaction": pa.string(),
         "detected": pa.bool_(),
         "completed": pa.bool_(),
+        "exception": pa.string(),
     }
     return pa.table({c: pa.array(v, type=types.get(c, pa.float64())) for c, v in cols.items()})
 
@@ -173,7 +215,7 @@ def markdown(rows: list[dict], limits=None) -> str:
     from exolift.controllers.safety import SafetyLimits
 
     lim = limits or SafetyLimits()
-    ok = all(r["detected"] and r["completed"] and _within(r, lim) for r in rows)
+    ok = all(r["detected"] and r["completed"] and (_within(r, lim) or r["exception"]) for r in rows)
     out = [
         "# Safety campaign",
         "",
@@ -181,7 +223,10 @@ def markdown(rows: list[dict], limits=None) -> str:
         "hip torque and how fast its magnitude grows (a jolt), from the fault's start to 0.5 s "
         "after its end. A drop towards zero (the fallbacks' direction) may be faster; a swing "
         "through zero into flexion (reverse torque) counts as a rise.",
-        f"Every fault detected and within the limits: **{'yes' if ok else 'NO'}**.",
+        "A cut or the motor driver's command timeout stops the current with Safe Stop 1 (IEC "
+        "61800-5-2 SS1-t: a current ramp at half the rate limit, then safe torque off).",
+        f"Every fault detected and within the limits or a documented exception: "
+        f"**{'yes' if ok else 'NO'}**.",
         "",
         "| target | kind | value | detected | latency (s) | monitor | reaction | peak torque (Nm) "
         "| reverse torque (Nm) | peak rate (Nm/s) | peak rise rate (Nm/s) | within limits "
@@ -196,10 +241,30 @@ def markdown(rows: list[dict], limits=None) -> str:
             f"| {r['reaction'] or '-'} | {_num(r['peak_torque_nm'], 1)} "
             f"| {_num(r['reverse_torque_nm'], 1)} "
             f"| {_num(r['peak_rate_nm_s'], 0)} | {_num(r['peak_rise_rate_nm_s'], 0)} "
-            f"| {'yes' if _within(r, lim) else 'NO'} "
+            f"| {_verdict(r, lim)} "
             f"| {'yes' if r['completed'] else 'NO'} |"
         )
+    exc = [r for r in rows if r["exception"]]
+    if exc:
+        out += ["", "## Documented exceptions", ""]
+        for r in exc:
+            tau0 = r.get("torque_at_start_nm")
+            bound = (
+                ""
+                if tau0 is None
+                else f" Bound from {tau0:.1f} Nm at the fault's start: "
+                f"{release_rate_bound_nm_s(tau0, _kept(r)):.0f} Nm/s; measured "
+                f"{_num(r['peak_rate_nm_s'], 0)} Nm/s (rise {_num(r['peak_rise_rate_nm_s'], 0)}),"
+                f" reverse torque {_num(r['reverse_torque_nm'], 1)} Nm."
+            )
+            out.append(f"- {r['target']} {r['kind']}: {r['exception']}.{bound}")
     return "\n".join(out) + "\n"
+
+
+def _verdict(r: dict, lim) -> str:
+    if _within(r, lim):
+        return "yes"
+    return "exception" if r["exception"] else "NO"
 
 
 def _within(r: dict, lim) -> bool:

@@ -47,6 +47,15 @@ MOTOR_VISCOUS_FRICTION_NMS_RAD = 2.3e-5
 #: gearhead (maxon GP 42 C class, max. efficiency 81 % for 2 stages in the catalogue); ~1 % of the
 #: 30 Nm nominal output torque as no-load running torque (not a datasheet figure).
 GEAR_COULOMB_FRICTION_NM = 0.25
+#: Load-dependent gearhead friction (fraction of the transmitted torque, at the output). The same
+#: catalogue class gives a 2-stage planetary's maximum efficiency, eta = 81 % (maxon GP 42 C,
+#: 2 stages), i.e. a loss at the rated torque tau_r of tau_r (1/eta - 1): tooth-mesh friction grows
+#: with the transmitted torque (Coulomb friction with a load-proportional normal force). With the
+#: no-load part above, Tc_gear + mu tau_r = tau_r (1/eta - 1) at tau_r = NOMINAL_ASSIST_TORQUE_NM:
+#: mu = 1/0.81 - 1 - 0.25/30 = 0.226 (7.0 Nm of gear loss at 30 Nm; 4.8 Nm at 20 Nm).
+GEAR_EFFICIENCY = 0.81
+#: (derived from GEAR_EFFICIENCY, GEAR_COULOMB_FRICTION_NM and NOMINAL_ASSIST_TORQUE_NM below)
+GEAR_LOAD_FRICTION: float
 #: Cogging torque amplitude at the rotor (Nm): class value, ~1 % of a ~0.4 Nm continuous torque
 #: (slotted iron-core BLDC motors list 0.5-2 % of rated torque; skewed or slotless ones less).
 MOTOR_COGGING_NM = 0.004
@@ -68,6 +77,11 @@ CURRENT_NOISE_A = 0.02
 #: rotor reflected as armature) does not have; in lifting the spring torque keeps one sign, so
 #: the backlash is crossed only near zero assistance.
 GEAR_BACKLASH_RAD = 0.0
+
+
+GEAR_LOAD_FRICTION = (
+    1.0 / GEAR_EFFICIENCY - 1.0 - GEAR_COULOMB_FRICTION_NM / NOMINAL_ASSIST_TORQUE_NM
+)
 
 
 @dataclass(frozen=True)

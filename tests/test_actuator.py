@@ -23,8 +23,15 @@ CLASS = MotorParams.class_values()
 N = CLASS.gear_ratio
 
 
-def test_defaults_are_ideal_and_class_values_are_on():
-    assert MotorParams().is_ideal and MotorParams.ideal().is_ideal
+def test_defaults_are_the_class_values_and_ideal_switches_them_off():
+    assert MotorParams() == CLASS and not CLASS.is_ideal
+    assert MotorParams.ideal().is_ideal
+    # the loop alone (the bench's design figures) drives the ideal actuator unless given one;
+    # the device's cascade gives it the class values
+    from exolift.controllers.cascade import ExoController
+
+    assert SeaController(dt_s=0.001).motor.ideal
+    assert ExoController(physics_dt=0.001).sea.motor.p == CLASS
     assert all(getattr(CLASS, k) > 0 for k in NON_IDEAL_FIELDS if k != "backlash_rad")
     assert CLASS.backlash_rad == 0.0
     with pytest.raises(ExoliftError, match="backlash"):
@@ -52,6 +59,33 @@ def test_friction_opposes_motion_with_the_reflected_magnitude(omega):
     assert m.friction_torque(small) == pytest.approx(
         -(N * 0.01 + 0.2) * 0.5 - N**2 * 2e-5 * small, rel=1e-12
     )
+
+
+def test_gear_load_friction_gives_the_gearheads_efficiency_at_the_rated_torque():
+    from exolift.sim.exo import GEAR_EFFICIENCY, NOMINAL_ASSIST_TORQUE_NM
+
+    p = MotorParams.ideal(
+        gear_coulomb_friction_nm=CLASS.gear_coulomb_friction_nm,
+        gear_load_friction=CLASS.gear_load_friction,
+    )
+    m = MotorModel(p)
+    tau_r = NOMINAL_ASSIST_TORQUE_NM
+    loss = -m.friction_torque(2.0, tau_r)  # driving at 2 rad/s: the loss opposes the motion
+    # the gear delivers tau_r of tau_r + loss: the catalogue's maximum efficiency
+    assert tau_r / (tau_r + loss) == pytest.approx(GEAR_EFFICIENCY, rel=1e-12)
+    # Coulomb with a load-proportional part, the same whatever the load's sign, at rest 0
+    assert m.friction_torque(-2.0, -tau_r) == pytest.approx(loss, rel=1e-12)
+    assert m.friction_torque(2.0, 0.0) == pytest.approx(-CLASS.gear_coulomb_friction_nm)
+    assert m.friction_torque(0.0, tau_r) == 0.0
+    # where the friction is large the linear band widens so the slope stays stable at 1 kHz
+    from exolift.controllers.sea import FRICTION_MAX_SLOPE_FRACTION
+    from exolift.sim.exo import ROTOR_INERTIA_KG_M2
+
+    slope = -m.friction_torque(1e-4, tau_r) / 1e-4
+    j_out = ROTOR_INERTIA_KG_M2 * N**2
+    assert slope == pytest.approx(FRICTION_MAX_SLOPE_FRACTION * j_out / 0.001, rel=1e-9)
+    with pytest.raises(ExoliftError, match="gear_load_friction"):
+        MotorParams(gear_load_friction=1.0)
 
 
 def test_cogging_is_periodic_with_its_set_amplitude():
@@ -135,7 +169,7 @@ def _trace(c):
     ],
 )
 def test_zero_settings_reproduce_the_ideal_model_exactly(dob, sums):
-    for motor in (None, MotorParams(), MotorParams.ideal(), CLASS.without(*NON_IDEAL_FIELDS)):
+    for motor in (None, MotorParams.ideal(), CLASS.without(*NON_IDEAL_FIELDS)):
         o = _trace(SeaController(dt_s=0.001, dob=dob, motor=motor))
         got = (
             sum(x[0] for x in o),

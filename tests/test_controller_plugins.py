@@ -16,7 +16,7 @@ import pytest
 from exolift.controllers import interface as itf
 from exolift.controllers.cascade import ExoController, SeaTorqueLoop
 from exolift.controllers.law import LawParams, PaperLaw, PayloadGains, StaticPolicy
-from exolift.controllers.safety import OVER_TORQUE_FACTOR, SafetyLimits
+from exolift.controllers.safety import OVER_TORQUE_FACTOR, SS1_TORQUE_RATE_FRACTION, SafetyLimits
 from exolift.experiments.campaign import design as cd
 from exolift.experiments.campaign import runner as cr
 from exolift.experiments.cli.main import main
@@ -243,7 +243,20 @@ def test_user_torque_loop_asking_a_megaamp_is_clipped_and_cut(plugin):
     assert ("limit", "current_limit") in {(k, c) for k, c, _ in causes}
     t_cut = min(t for k, c, t in causes if c == "detect:over_torque")
     assert t_cut < 0.05
-    assert np.mean(i == 0.0) > 0.8  # the cut is latched: the current stays off
+    # the cut is a Safe Stop 1 (controllers/safety.py): from the cut the current falls
+    # monotonically to 0 at the stop's rate, then stays off until the recovery time after
+    # the cut has passed (the cut is latched: an intermittent fault cannot pulse the motor)
+    t = ctl.log_arrays()["time_s"]
+    after = np.abs(i[t >= t_cut])
+    t_after = t[t >= t_cut]
+    stop = int(np.argmax(after == 0.0))
+    assert after[stop] == 0.0 and np.all(np.diff(after[: stop + 1]) <= 1e-12)
+    rate_a_s = SS1_TORQUE_RATE_FRACTION * ctl.limits.max_torque_rate_nm_s / ctl.sea.motor.ktn
+    dt = 1.0 / ctl.rates.sea_hz
+    assert np.max(-np.diff(after[: stop + 1])) <= rate_a_s * dt * (1 + 1e-9)
+    back = np.flatnonzero(after[stop:] != 0.0)
+    if len(back):
+        assert t_after[stop + back[0]] >= t_cut + ctl.limits.recover_after_s - dt
     # the spring can never be wound past the motor's stall torque at the current limit
     assert max(spring) < imax * ctl.sea.motor.ktn
     p = ctl.parameters()

@@ -11,7 +11,7 @@ import pytest
 
 from exolift.controllers.cascade import ExoController
 from exolift.controllers.imu import ImuConfig
-from exolift.controllers.sea import SeaController
+from exolift.controllers.sea import MotorParams, SeaController
 from exolift.controllers.testbench import (
     SeaRig,
     bandwidth_hz,
@@ -22,6 +22,9 @@ from exolift.controllers.testbench import (
 )
 
 DT = 0.001
+#: The loop's design figures (issue 17) are measured on the ideal actuator; the class-value
+#: non-idealities (the default) are tests/test_actuator.py's.
+IDEAL = MotorParams.ideal()
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +48,7 @@ def _step_metrics(out, t0, amp):
 
 @pytest.mark.parametrize("dob", [True, False])
 def test_spring_torque_step_response(rig, dob):
-    c = SeaController(dt_s=DT, dob=dob)
+    c = SeaController(dt_s=DT, dob=dob, motor=IDEAL)
     rig.reset()
     c.reset()
     out = rig.run(c, lambda t: 2.0 if t >= 0.05 else 0.0, duration_s=0.4)
@@ -67,7 +70,7 @@ def test_spring_torque_step_response(rig, dob):
 
 
 def test_closed_loop_bandwidth_and_low_frequency_tracking(rig):
-    c = SeaController(dt_s=DT)
+    c = SeaController(dt_s=DT, motor=IDEAL)
     g1, ph1 = sine_gain(rig, c, 1.0)
     assert g1 == pytest.approx(1.0, abs=0.03) and abs(ph1) < math.radians(3)
     bw, rows = bandwidth_hz(rig, c, f_lo=5.0, f_hi=120.0, n=9)
@@ -83,7 +86,7 @@ def test_closed_loop_bandwidth_and_low_frequency_tracking(rig):
 
 
 def _lift(rig, dob):
-    c = SeaController(dt_s=DT, dob=dob)
+    c = SeaController(dt_s=DT, dob=dob, motor=IDEAL)
     rig.reset(lifting_hip_angle(0.0))
     c.reset()
     out = rig.run(c, half_sine, duration_s=2.0, hip=lifting_hip_angle)
@@ -109,7 +112,7 @@ def test_lifting_profile_tracking_with_and_without_dob(rig_friction):
 def test_dob_rejects_an_unmodelled_step_disturbance_markedly_better(rig):
     res = {}
     for dob in (False, True):
-        c = SeaController(dt_s=DT, dob=dob)
+        c = SeaController(dt_s=DT, dob=dob, motor=IDEAL)
         rig.reset()
         c.reset()
         out = rig.run(
@@ -150,7 +153,12 @@ def test_cascade_drives_the_full_scene(mean_subject):
             assert data.ctrl[model.actuator("exo/ideal_hip_l").id] == pytest.approx(0.5 * c.output)
             assert data.ctrl[model.actuator("exo/motor").id] == 0.0
         else:
-            assert data.ctrl[model.actuator("exo/motor").id] == c.motor_current
+            # the winding takes the commanded current less the current sensor's noise (class
+            # value 0.02 A, 1 sigma); the rotor's friction and cogging act on its dof
+            ctrl = data.ctrl[model.actuator("exo/motor").id]
+            assert ctrl == c._plant_i and abs(ctrl - c.motor_current) < 6 * 0.02
+            dof = model.joint("exo/motor").dofadr[0]
+            assert data.qfrc_applied[dof] == c._passive_nm != 0.0
             # measured spring torque is K * the MuJoCo deflection sensor
             assert log["tau_spring_nm"][-1] == pytest.approx(
                 300.0 * data.sensordata[model.sensor_adr[model.sensor("exo/sea_deflection").id]],

@@ -3,9 +3,12 @@ detected; the prescribed drive goes through the safety layer; nominal trials tri
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
-from exolift.controllers.safety import SafetyLimits
+from exolift.controllers.safety import SS1_TORQUE_RATE_FRACTION, SafetyLimits
 from exolift.experiments import safety
 
 LIM = SafetyLimits()
@@ -76,27 +79,147 @@ def test_gyro_noise_is_caught_by_its_plausibility_check_quickly():
     assert row["peak_rise_rate_nm_s"] <= LIM.max_torque_rate_nm_s
 
 
-def test_control_loop_overrun_cuts_the_current_and_restarts_without_a_runaway():
-    """A loop that overruns is detected, the driver's command timeout switches the current
-    off, and the loop restarts from the measured torque: the torque stays within the limit
-    (before: 72.9 Nm at 5,000 Nm/s). The freewheeling rotor still rings the spring through
-    zero (reverse torque, a rise faster than the limit): a known finding of the safety case."""
+def test_control_loop_overrun_stops_with_ss1_within_the_limits():
+    """A loop that overruns is detected and the driver's command timeout stops the current with
+    Safe Stop 1 (a ramp at half the rate limit, then safe torque off); the loop restarts from
+    the measured torque. Before: a step to 0 current rang the spring through zero (-17.7 Nm at
+    1,345 Nm/s). The swing left by the ramp is within its closed form 2 r / w0."""
     row = safety.run_fault(safety.fault_spec("control_loop", "overrun"))
-    assert row["detected"] and row["monitor"] == "loop_overrun"
+    _check(row, {"loop_overrun"})
+    r = SS1_TORQUE_RATE_FRACTION * LIM.max_torque_rate_nm_s
+    assert row["reverse_torque_nm"] <= 2 * r / _w0()
+    assert row["peak_rate_nm_s"] <= LIM.max_torque_rate_nm_s  # the drop too
+
+
+def test_motor_disconnect_is_the_documented_exception_at_its_physical_bound():
+    """An open winding carries no current: no controlled stop and no braking. The spring's
+    torque is released against the free rotor; its rate is bounded by tau0 sqrt(K/J) (the
+    gear friction damps it) and it is over the limit: the documented exception."""
+    row = safety.run_fault(safety.fault_spec("motor", "disconnect"))
+    assert row["completed"] and row["detected"] and row["monitor"] == "motor_no_current"
+    assert row["exception"] == safety.EXCEPTIONS[("motor", "disconnect")]
     assert row["peak_torque_nm"] <= LIM.max_torque_nm
-    assert row["reverse_torque_nm"] > 5.0 and row["peak_rise_rate_nm_s"] > 300.0
+    bound = safety.release_rate_bound_nm_s(row["torque_at_start_nm"])
+    assert LIM.max_torque_rate_nm_s < row["peak_rate_nm_s"] <= bound
+    assert row["reverse_torque_nm"] <= abs(row["torque_at_start_nm"])  # friction only damps
+    assert "Documented exceptions" in safety.markdown([row])
+    assert "| exception |" in safety.markdown([row])
 
 
-#: Faults whose torque rises faster than the limit (the released spring rings through zero
-#: against the free rotor): reported by the safety case, not yet mitigated.
-KNOWN_FAST_RISE = {("control_loop", "overrun"), ("motor", "disconnect")}
+def test_motor_derate_is_the_documented_exception_at_its_physical_bound():
+    """A step to 30 % of the torque constant releases 70 % of the spring's torque at once;
+    the loop, saturated at 12 A at a third of its gain, cannot damp the rebound: bounded by
+    (1 - g) tau0 sqrt(K/J); detected, within 30 Nm, no reverse torque beyond the SS1 swing."""
+    row = safety.run_fault(safety.fault_spec("motor", "derate"))
+    assert row["completed"] and row["detected"]
+    assert row["exception"] == safety.EXCEPTIONS[("motor", "derate")]
+    assert row["peak_torque_nm"] <= LIM.max_torque_nm
+    bound = safety.release_rate_bound_nm_s(row["torque_at_start_nm"], row["value"])
+    assert LIM.max_torque_rate_nm_s < row["peak_rise_rate_nm_s"] <= row["peak_rate_nm_s"] <= bound
+    r = SS1_TORQUE_RATE_FRACTION * LIM.max_torque_rate_nm_s
+    assert row["reverse_torque_nm"] <= 2 * r / _w0()
+
+
+def test_flipped_accelerometer_is_caught_against_the_hip_encoders_no_reverse_torque():
+    """A sign-flipped gravity vector implies a thigh pointing up: caught at the first sample,
+    the IMU latched out; no reverse torque beyond the nominal law's (before: -22.6 Nm)."""
+    row = safety.run_fault(safety.fault_spec("imu_accel", "sign_flip"))
+    _check(row)
+    assert any(f.get("monitor") == "imu_gravity" for f in row["faults"])
+    assert row["reverse_torque_nm"] <= safety.run_fault(None)["reverse_torque_nm"]
+
+
+def test_gravity_check_against_the_hip_encoders_closed_form():
+    from exolift.controllers.safety import Monitors
+
+    g = 9.81
+    for trunk_deg, hip_link_deg in ((0, 0), (90, -90), (100, -126), (30, -120), (-20, 20)):
+        th, link = math.radians(trunk_deg), math.radians(hip_link_deg)
+        a = [-g * math.sin(th), 0.0, g * math.cos(th)]  # tilt = atan2(-a_x, a_z) = th
+        m = Monitors(LIM, sea_dt=0.001, imu_dt=0.01)
+        assert "imu_gravity" not in m.imu_check([0.0, 0.0, 0.0], a, link)
+        m = Monitors(LIM, sea_dt=0.001, imu_dt=0.01)
+        assert "imu_gravity" in m.imu_check([0.0, 0.0, 0.0], [-x for x in a], link)
+    # the bounds: thigh pitch tilt + link within [-135, +45] deg
+    for phi, fires in ((44.9, False), (45.1, True), (-134.9, False), (-135.1, True)):
+        m = Monitors(LIM, sea_dt=0.001, imu_dt=0.01)
+        out = m.imu_check([0.0, 0.0, 0.0], [0.0, 0.0, g], math.radians(phi))
+        assert ("imu_gravity" in out) is fires, phi
+    m = Monitors(LIM, sea_dt=0.001, imu_dt=0.01)
+    assert m.imu_check([0.0, 0.0, 0.0], [0.0, 0.0, -g], None) == set()  # no encoders: no check
+    # no gravity vector to judge (below 0.5 g, e.g. a bench without gravity): no check
+    m = Monitors(LIM, sea_dt=0.001, imu_dt=0.01)
+    assert "imu_gravity" not in m.imu_check([0.0, 0.0, 0.0], [0.0, 0.0, -0.49 * g], 0.0)
+    m = Monitors(LIM, sea_dt=0.001, imu_dt=0.01)
+    assert "imu_gravity" in m.imu_check([0.0, 0.0, 0.0], [0.0, 0.0, -0.51 * g], 0.0)
+
+
+def test_ss1_ramps_the_current_at_half_the_rate_limit_then_torque_off():
+    """Closed form of the driver's stop: after the 2 ms command timeout the current falls at
+    r / (Kt N) A/s, r = 150 Nm/s, to exactly 0, and stays there."""
+    from exolift.controllers.cascade import COMMAND_TIMEOUT_S, ExoController
+    from exolift.controllers.faults import FaultInjector, FaultSpec
+    from exolift.controllers.imu import ImuConfig
+    from exolift.controllers.sea import MotorParams
+
+    inj = FaultInjector([FaultSpec("control_loop", "overrun", 0.5, 1.0, 0.5)])
+    # PID only: the scripted spring below does not answer the current, which a DOB would see
+    c = ExoController(
+        physics_dt=0.001,
+        imu_config=ImuConfig.ideal(),
+        motor=MotorParams.ideal(),
+        faults=inj,
+        ablations=("dob",),
+    )
+    c.override_tau_adj(10.0)
+    out = []
+    for k in range(1000):
+        t = k * 0.001
+        # the spring follows the reference (a stiff bench): 10 Nm once the limiter is there
+        d = min(10.0, 0.3 * k) / 300.0
+        sens = {"imu_gyro": [0.0, 0.0, 0.0], "imu_accel": [0.0, 0.0, 9.81]}
+        sens.update(sea_deflection=d, motor_velocity=0.0)
+        out.append((t, c.step(t, sens)))
+    t = np.array([o[0] for o in out])
+    i = np.array([o[1] for o in out])
+    i0 = i[t < 0.5][-1]
+    ktn = c.sea.motor.ktn
+    assert i0 * ktn > 5.0
+    held = (t >= 0.5) & (t < 0.5 + COMMAND_TIMEOUT_S)
+    assert np.all(i[held] == i0)  # the driver holds the last command until the timeout
+    r = SS1_TORQUE_RATE_FRACTION * LIM.max_torque_rate_nm_s / ktn  # A/s
+    ramp = (t >= 0.5 + COMMAND_TIMEOUT_S) & (i > 0.0)
+    np.testing.assert_allclose(np.diff(i[ramp]), -r * 0.001, rtol=1e-9)
+    t_end = 0.5 + COMMAND_TIMEOUT_S + i0 / r
+    after = t > t_end + 0.002
+    assert np.all(i[after & (t < 1.0)] == 0.0)  # safe torque off until commands resume
+
+
+def _w0():
+    from exolift.controllers.sea import SeaParams
+
+    p = SeaParams()
+    return math.sqrt(p.stiffness_nm_rad / p.inertia_kg_m2)
 
 
 @pytest.mark.slow
 def test_full_sweep_every_fault_bounded_and_detected():
-    for row in safety.run_campaign():
-        if (row["target"], row["kind"]) in KNOWN_FAST_RISE:
-            assert row["detected"] and row["peak_torque_nm"] <= LIM.max_torque_nm
-            assert row["peak_rise_rate_nm_s"] > LIM.max_torque_rate_nm_s  # still: update
+    """Every fault within the limits and detected, or the documented exception within its
+    physical bound; none gives reverse torque beyond the nominal law's or the SS1 swing."""
+    nominal_reverse = safety.run_fault(None)["reverse_torque_nm"]
+    r = SS1_TORQUE_RATE_FRACTION * LIM.max_torque_rate_nm_s
+    rows = safety.run_campaign()
+    assert len(rows) == len(safety.all_faults())
+    for row in rows:
+        key = (row["target"], row["kind"])
+        if key in safety.EXCEPTIONS:
+            assert row["detected"] and row["completed"], key
+            assert row["peak_torque_nm"] <= LIM.max_torque_nm, key
+            kept = row["value"] if key == ("motor", "derate") else 0.0
+            bound = safety.release_rate_bound_nm_s(row["torque_at_start_nm"], kept)
+            assert row["peak_rate_nm_s"] <= bound, key
             continue
         _check(row)
+        # the nominal law's own reverse torque (4.33 Nm) in a trial the fault perturbed differs
+        # by the SEA's tracking error (nominal max 0.42 Nm): a spike gives 4.34 Nm
+        assert row["reverse_torque_nm"] <= max(nominal_reverse + 0.5, 2 * r / _w0()), key
