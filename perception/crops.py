@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-__all__ = ["crop_square"]
+__all__ = ["crop_square", "crop_square_labels"]
 
 
 def crop_square(image: np.ndarray, box: np.ndarray, size: int, margin: float = 0.1) -> np.ndarray:
@@ -34,3 +34,31 @@ def crop_square(image: np.ndarray, box: np.ndarray, size: int, margin: float = 0
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - b0 : sy1 - b0, sx0 - a0 : sx1 - a0] = image[sy0:sy1, sx0:sx1]
     return np.asarray(Image.fromarray(out).resize((size, size), Image.BILINEAR))
+
+
+def crop_square_labels(labels: np.ndarray, box: np.ndarray, size: int, margin: float = 0.1):
+    """The same square as :func:`crop_square` of an integer label map, nearest-neighbour
+    resized (labels are not blended); 0 outside the image.
+
+    Args:
+        labels: uint8 ``(H, W)``.
+        box: ``(x0, y0, x1, y1)`` in this map's pixels.
+        size: output side, px.
+
+    Returns:
+        uint8 ``(size, size)``.
+    """
+    from PIL import Image
+
+    x0, y0, x1, y1 = (float(v) for v in box)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    half = max(x1 - x0, y1 - y0, 2.0) * (1 + margin) / 2
+    a0, b0 = int(math.floor(cx - half)), int(math.floor(cy - half))
+    side = max(int(math.ceil(2 * half)), 2)
+    h, w = labels.shape[:2]
+    out = np.zeros((side, side), dtype=np.uint8)
+    sx0, sy0 = max(a0, 0), max(b0, 0)
+    sx1, sy1 = min(a0 + side, w), min(b0 + side, h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - b0 : sy1 - b0, sx0 - a0 : sx1 - a0] = labels[sy0:sy1, sx0:sx1]
+    return np.asarray(Image.fromarray(out).resize((size, size), Image.NEAREST))

@@ -51,7 +51,10 @@ __all__ = [
     "UnknownBoxTypeError",
     "UnknownLayoutError",
     "add_box",
+    "GENERATED_TEST_RANGE",
+    "GENERATED_TRAIN_RANGE",
     "default_catalogue_path",
+    "generate_layout",
     "load_catalogue",
     "payload_class",
     "plan_contents",
@@ -334,6 +337,33 @@ class Catalogue:
         for box_type in self.box_types.values():
             for layout in self.layouts.values():
                 plan_contents(box_type=box_type, layout=layout)
+
+    def extended(
+        self,
+        *,
+        box_types: Mapping[str, BoxType] | None = None,
+        layouts: Mapping[str, ContentLayout] | None = None,
+    ) -> Catalogue:
+        """A copy with more box types and/or layouts (e.g. generated ones); ids must be new.
+
+        Raises:
+            CatalogueError: If an added id is already defined.
+        """
+        new_types, new_layouts = dict(box_types or {}), dict(layouts or {})
+        for kind, old, new in (
+            ("box type", self.box_types, new_types),
+            ("layout", self.layouts, new_layouts),
+        ):
+            taken = sorted(set(old) & set(new))
+            if taken:
+                raise CatalogueError(
+                    f"{kind} id {taken[0]!r} is already in the catalogue; pick a new id"
+                )
+        return Catalogue(
+            box_types={**self.box_types, **new_types},
+            layouts={**self.layouts, **new_layouts},
+            source=self.source,
+        )
 
     def _source_hint(self) -> str:
         return str(self.source) if self.source is not None else CATALOGUE_RELPATH
@@ -883,3 +913,211 @@ def _parse_catalogue(raw: Mapping[str, Any], *, source: Path | None) -> Catalogu
             raise CatalogueError(f"duplicate layout id {layout.id!r}")
         layouts[layout.id] = layout
     return Catalogue(box_types=box_types, layouts=layouts, source=source)
+
+
+# --------------------------------------------------------------------------
+# procedural contents
+# --------------------------------------------------------------------------
+
+GENERATED_TRAIN_RANGE = (0, 1_000_000)
+"""Layout indices ``[lo, hi)`` that training data may use (:func:`generate_layout`)."""
+
+GENERATED_TEST_RANGE = (1_000_000, 2_000_000)
+"""Layout indices ``[lo, hi)`` reserved for evaluation; disjoint from the training range."""
+
+GENERATED_PAYLOAD_RANGE_KG = (2.5, 17.5)
+"""Total box masses drawn by :func:`generate_layout`: the paper's 5 / 10 / 15 kg payloads
++- 2.5 kg, so every class is covered and the class limits (7.5, 12.5 kg) lie inside."""
+
+NEAR_LIMIT_FRACTION = 0.5
+"""Share of generated boxes whose total mass is drawn within :data:`NEAR_LIMIT_HALF_WIDTH_KG`
+of a class limit (the hard cases), the rest uniformly over the payload range."""
+
+NEAR_LIMIT_HALF_WIDTH_KG = 1.0
+"""Half width of the band around each class limit, kg."""
+
+ITEM_DENSITY_RANGE_KG_M3 = (3100.0, 3900.0)
+"""Mass per volume of the item primitives, kg/m^3. Not a material density: the range of the
+catalogue's own items (solid discs, spheres and capsule-and-disc dumbbells standing for plates
+with centre holes, kettlebells without handles, dumbbells), 3110 (kettlebell_8) to 3890
+(dumbbell_5) kg/m^3, so a generated item of a given mass looks as large as a catalogue one."""
+
+ITEM_MASS_RANGE_KG = {"plate": (0.5, 7.0), "dumbbell": (1.0, 7.0), "kettlebell": (2.0, 12.0)}
+"""Mass range of one generated item per kind, kg (commercial plates 0.5-25 kg, fixed
+dumbbells 1-10 kg and kettlebells 2-32 kg, cut to what fits the catalogue's boxes)."""
+
+PLATE_THICKNESS_RATIO = (0.15, 0.25)
+"""Plate thickness / radius (the catalogue's plates: 0.19-0.20)."""
+
+DUMBBELL_LENGTH_M = (0.20, 0.34)
+"""Dumbbell length end to end, m (the catalogue's: 0.24-0.30)."""
+
+DUMBBELL_BAR_RADIUS_M = (0.012, 0.017)
+"""Dumbbell handle radius, m (the catalogue's: 0.014-0.016; grips are 25-35 mm thick)."""
+
+DUMBBELL_END_RATIO = (0.9, 1.3)
+"""Dumbbell end-cylinder length / radius (the catalogue's: 1.09-1.13)."""
+
+_MAX_ITEMS = 6
+_KINDS = ("plate", "dumbbell", "kettlebell")
+
+
+def _sample_total_kg(rng: np.random.Generator) -> float:
+    lo, hi = GENERATED_PAYLOAD_RANGE_KG
+    if rng.random() < NEAR_LIMIT_FRACTION:
+        limit = (7.5, 12.5)[int(rng.integers(2))]
+        return float(limit + rng.uniform(-NEAR_LIMIT_HALF_WIDTH_KG, NEAR_LIMIT_HALF_WIDTH_KG))
+    return float(rng.uniform(lo, hi))
+
+
+def _item_colour(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    """Gym weights: mostly black/grey iron or rubber, some coloured coatings."""
+    if rng.random() < 0.6:
+        v = float(rng.uniform(0.04, 0.3))
+        return (*(min(1.0, v * float(rng.uniform(0.9, 1.1))) for _ in range(3)), 1.0)  # type: ignore[return-value]
+    hue = rng.uniform(0.0, 1.0)
+    sat, val = rng.uniform(0.5, 0.9), rng.uniform(0.2, 0.75)
+    import colorsys
+
+    r, g, b = colorsys.hsv_to_rgb(hue, sat, val)
+    return (float(r), float(g), float(b), 1.0)
+
+
+def _generated_item(rng: np.random.Generator, kind: str, mass: float, k: int) -> ContentItem:
+    rho = float(rng.uniform(*ITEM_DENSITY_RANGE_KG_M3))
+    vol = mass / rho
+    common = {
+        "kind": kind,
+        "item_id": f"gen_{kind}_{k}",
+        "mass_kg": float(mass),
+        "x_frac": float(rng.uniform(-1.0, 1.0)),
+        "y_frac": float(rng.uniform(-1.0, 1.0)),
+        "orientation": str(rng.choice(_ORIENTATIONS[kind])),
+        "rgba": _item_colour(rng),
+    }
+    if kind == "plate":
+        a = float(rng.uniform(*PLATE_THICKNESS_RATIO))
+        r = (vol / (math.pi * a)) ** (1.0 / 3.0)
+        return ContentItem(radius_m=r, thickness_m=a * r, **common)
+    if kind == "dumbbell":
+        length = float(rng.uniform(*DUMBBELL_LENGTH_M))
+        bar_r = float(rng.uniform(*DUMBBELL_BAR_RADIUS_M))
+        b = float(rng.uniform(*DUMBBELL_END_RATIO))
+        # volume = 2 pi b r^3 (ends) + pi bar_r^2 (length - 2 b r) (bar): solve for r by a
+        # bisection; a handle too short to grip (< 3 cm
+        # between the ends) is lengthened first and r solved again for the final length
+        bar_r0 = bar_r
+
+        def solve(length: float) -> tuple[float, float]:
+            def excess(r: float) -> float:
+                br = min(bar_r0, 0.6 * r)
+                return 2.0 * math.pi * b * r**3 + math.pi * br**2 * (length - 2.0 * b * r) - vol
+
+            lo_r, hi_r = 1e-3, 0.5  # excess() rises with r on this bracket: bisection
+            for _ in range(80):
+                mid = 0.5 * (lo_r + hi_r)
+                lo_r, hi_r = (mid, hi_r) if excess(mid) < 0.0 else (lo_r, mid)
+            r = 0.5 * (lo_r + hi_r)
+            return r, min(bar_r0, 0.6 * r)
+
+        r, bar_r = solve(length)
+        if length <= 2.0 * b * r + 0.03:
+            length = 2.0 * b * r + 0.03 + float(rng.uniform(0.0, 0.05))
+            r, bar_r = solve(length)
+        t = b * r
+        return ContentItem(radius_m=r, thickness_m=t, length_m=length, bar_radius_m=bar_r, **common)
+    r = (3.0 * vol / (4.0 * math.pi)) ** (1.0 / 3.0)
+    return ContentItem(radius_m=r, **common)
+
+
+def generate_layout(
+    index: int, box_type: BoxType, *, total_kg: float | None = None
+) -> ContentLayout:
+    """A random content layout for one box type, the same for the same ``index`` and type.
+
+    Draws the total mass (:data:`GENERATED_PAYLOAD_RANGE_KG`, half of the boxes near a class
+    limit unless ``total_kg`` is given), splits the contents' mass (total - shell) into 1-6
+    items (Dirichlet shares), gives each a kind whose mass range holds its share, a size from
+    its mass (:data:`ITEM_DENSITY_RANGE_KG_M3` and the shape ratios above), a colour, an
+    orientation and a position; overlapping items stack (:func:`plan_contents`). Item masses
+    are exact (mass scale 1): the layout's ``payload_kg`` is shell + contents.
+
+    Args:
+        index: Layout index; training data draws from :data:`GENERATED_TRAIN_RANGE`, evaluation
+            from :data:`GENERATED_TEST_RANGE` (disjoint, so no generated layout is in both).
+        box_type: The box to fill (the items must fit its interior).
+        total_kg: Total box mass (shell + contents), kg; default: drawn.
+
+    Returns:
+        A layout with id ``gen<index>_<type id>``, ``held_out`` True for test-range indices.
+
+    Raises:
+        InvalidInputError: If ``index`` is negative or ``total_kg`` leaves less than 0.5 kg of
+            contents or more than fits.
+        CatalogueError: If no layout fitting the box was found (should not happen for the
+            catalogue's boxes).
+    """
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+        raise InvalidInputError(f"index must be a whole number >= 0, got {index!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([0x6C61796F, int(index)]))
+    total = _sample_total_kg(rng) if total_kg is None else float(total_kg)
+    contents = total - box_type.shell_mass_kg
+    if not math.isfinite(contents) or contents < 0.5 or contents > _MAX_ITEMS * 12.0:
+        raise InvalidInputError(
+            f"total_kg {total_kg!r} leaves {contents:g} kg of contents in {box_type.id!r}; "
+            f"pass a total of shell + 0.5 kg to shell + {_MAX_ITEMS * 12} kg"
+        )
+    held_out = GENERATED_TEST_RANGE[0] <= index < GENERATED_TEST_RANGE[1]
+    layout_id = f"gen{int(index)}_{box_type.id}"
+    for _ in range(200):
+        n_min = max(1, math.ceil(contents / 12.0))
+        n_max = max(n_min, min(_MAX_ITEMS, int(contents / 0.5)))
+        n = int(rng.integers(n_min, n_max + 1))
+        shares = rng.dirichlet(np.full(n, 2.0)) * contents
+        items = []
+        for k, m in enumerate(shares):
+            kinds = [
+                kd for kd in _KINDS if ITEM_MASS_RANGE_KG[kd][0] <= m <= ITEM_MASS_RANGE_KG[kd][1]
+            ]
+            if not kinds:
+                break
+            items.append(_generated_item(rng, str(rng.choice(kinds)), float(m), k))
+        if len(items) != n:
+            continue
+        # masses exactly sum to the contents (the last one takes the rounding)
+        last = items[-1]
+        items[-1] = ContentItem(
+            **{**last.__dict__, "mass_kg": contents - math.fsum(i.mass_kg for i in items[:-1])}
+        )
+        layout = ContentLayout(
+            id=layout_id,
+            payload_kg=box_type.shell_mass_kg + contents,
+            held_out=held_out,
+            items=tuple(items),
+        )
+        for _ in range(8):  # re-place the items a few times before new masses
+            try:
+                plan_contents(box_type=box_type, layout=layout)
+            except CatalogueError:
+                layout = ContentLayout(
+                    id=layout_id,
+                    payload_kg=layout.payload_kg,
+                    held_out=held_out,
+                    items=tuple(
+                        ContentItem(
+                            **{
+                                **i.__dict__,
+                                "x_frac": float(rng.uniform(-1.0, 1.0)),
+                                "y_frac": float(rng.uniform(-1.0, 1.0)),
+                                "orientation": str(rng.choice(_ORIENTATIONS[i.kind])),
+                            }
+                        )
+                        for i in layout.items
+                    ),
+                )
+                continue
+            return layout
+    raise CatalogueError(
+        f"no generated layout {index} with {contents:g} kg of contents fits box type "
+        f"{box_type.id!r}; pass a smaller total_kg or a larger box"
+    )

@@ -41,7 +41,10 @@ def test_shipped_weights_match_their_checksums():
     folder = default_weights_dir()
     lines = (folder / "SHA256SUMS").read_text().split("\n")
     sums = dict(reversed(line.split("  ")) for line in lines if line.strip())
-    assert set(sums) == {"detector_head.pt", "classifier_cnn.pt", "classifier_attention.pt"}
+    shipped = {"detector_head.pt", "classifier_cnn.pt", "classifier_attention.pt"}
+    # issue 13: the counting model and a detector head trained on domain-randomised frames
+    # ship beside them, in new files
+    assert shipped <= set(sums) <= shipped | {"counting_density.pt", "detector_head_dr.pt"}
     for name, digest in sums.items():
         assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest
     assert (folder / "COMMAND.txt").read_text().startswith("exolift perception train")

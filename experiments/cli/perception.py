@@ -85,6 +85,32 @@ def add_parser(subparsers) -> None:
         default=0,
         help="extra crops per box with jittered box edges (detector-like errors; 0)",
     )
+    d.add_argument(
+        "--layouts",
+        choices=("catalogue", "generated", "mixed"),
+        default="catalogue",
+        help="box contents: the catalogue's layouts of each split, generated ones (disjoint "
+        "index ranges for train and test), or half and half (catalogue)",
+    )
+    d.add_argument(
+        "--randomize",
+        action="store_true",
+        help="domain randomisation: shell tints and opacity, floor tint, more clutter",
+    )
+    d.add_argument(
+        "--arms-prob",
+        type=_positive(float),
+        default=0.0,
+        help="fraction of views with the wearer's forearms and hands in view (0)",
+    )
+    d.add_argument(
+        "--approach",
+        action="store_true",
+        help="each scene's views follow one walking approach to a box, with gait motion",
+    )
+    d.add_argument(
+        "--crop-size", type=_positive(int), default=128, help="classifier crop side, px (128)"
+    )
     d.add_argument("--workers", type=int, default=2, help="render processes (2)")
     d.set_defaults(func=_run_dataset)
 
@@ -138,22 +164,62 @@ def add_parser(subparsers) -> None:
 
     e = sub.add_parser(
         "eval",
-        help="evaluate weights on a dataset's held-out split",
-        description="AP@0.5 of the detector and accuracy of both classifiers.",
+        help="evaluate the heads and the detector on freshly rendered views (four groups)",
+        description="Render views never used in training and score every classifier head on "
+        "four groups (training types x training layouts, training types x unseen layouts, "
+        "unseen translucent types x unseen layouts, unseen opaque types): accuracy, confusion, "
+        "calibration error and abstention under the shipped temperature; and the detector's "
+        "recall on unseen shell colours. Writes eval.json and eval.md. With --data, the "
+        "earlier evaluation of a dataset's test split instead (metrics.json).",
     )
     e.add_argument(
         "--data",
         type=Path,
         nargs="+",
-        required=True,
-        help="folder(s) from `perception dataset` (their test splits are concatenated)",
+        default=None,
+        help="score these `perception dataset` folders' test splits instead of rendering",
     )
     e.add_argument("--weights", type=Path, default=None, help="weights (default: shipped)")
-    e.add_argument("--out", type=Path, required=True, help="output folder with metrics.json")
+    e.add_argument("--out", type=Path, required=True, help="output folder (new, or --overwrite)")
     _add_overwrite(e)
     e.add_argument(
-        "--seed", type=int, default=0, help="seed (recorded; evaluation is deterministic)"
+        "--seed",
+        type=int,
+        default=2026,
+        help="render seed (2026; the groups' seed streams are never a dataset split's)",
     )
+    e.add_argument(
+        "--views-per-group",
+        type=_positive(int),
+        default=150,
+        help="close-range views rendered per group, 1-4 crops each (150)",
+    )
+    e.add_argument(
+        "--detector-views",
+        type=_positive(int),
+        default=200,
+        help="full frames of held-out box types for the detector's recall (200; 0 skips)",
+    )
+    e.add_argument(
+        "--heads",
+        nargs="+",
+        default=["cnn", "attention"],
+        help="heads: cnn, attention, counting (the item-density model; default cnn attention)",
+    )
+    e.add_argument(
+        "--p-generated",
+        type=_positive(float),
+        default=0.75,
+        help="share of generated layouts among unseen contents (0.75; the rest: the "
+        "catalogue's held-out layouts)",
+    )
+    e.add_argument(
+        "--arms-prob",
+        type=_positive(float),
+        default=0.0,
+        help="fraction of views with the wearer's forearms in view (0)",
+    )
+    e.add_argument("--workers", type=int, default=1, help="render processes (1)")
     e.set_defaults(func=_run_eval)
 
 
@@ -202,6 +268,8 @@ def _run_dataset(args) -> int:
         at_least_1=("n_train", "n_test", "views_per_scene", "workers"),
         at_least_0=("seed", "n_train_close", "n_test_close", "crop_jitter"),
     )
+    _number("--arms-prob", args.arms_prob, ge=0.0, le=1.0)
+    _number("--crop-size", args.crop_size, integer=True, ge=16, le=1024)
     lo, hi = (_number("--close-range", v, gt=0.0, le=20.0) for v in args.close_range)
     if lo >= hi:
         raise PerceptionCliError(
@@ -216,6 +284,11 @@ def _run_dataset(args) -> int:
         close_range_m=tuple(args.close_range),
         crop_jitter=args.crop_jitter,
         seed=args.seed,
+        layouts=args.layouts,
+        randomize=args.randomize,
+        arms_prob=float(args.arms_prob),
+        approach=args.approach,
+        crop_size=args.crop_size,
     )
     total = args.n_train + args.n_test + args.n_train_close + args.n_test_close
     _check_out(args, total * 100_000)
@@ -310,6 +383,64 @@ def _run_train(args) -> int:
 
 
 def _run_eval(args) -> int:
+    if args.data is None:
+        return _run_eval_groups(args)
+    return _run_eval_data(args)
+
+
+def _run_eval_groups(args) -> int:
+    from exolift.errors import InvalidInputError
+    from exolift.io import atomic_dir
+    from exolift.perception import eval as ev
+    from exolift.perception.classifier import HEADS
+    from exolift.perception.models import default_weights_dir, verify_weights
+
+    _check_flags(
+        args,
+        at_least_1=("views_per_group", "workers"),
+        at_least_0=("seed", "detector_views"),
+    )
+    for flag, v in (("--p-generated", args.p_generated), ("--arms-prob", args.arms_prob)):
+        _number(flag, v, ge=0.0, le=1.0)
+    known = (*HEADS, ev.COUNTING)
+    bad = [h for h in args.heads if h not in known]
+    if bad:
+        raise PerceptionCliError(
+            f"--heads {bad[0]!r} unknown; use one or more of {', '.join(known)}"
+        )
+    folder = Path(args.weights) if args.weights is not None else default_weights_dir()
+    if not folder.is_dir():
+        raise PerceptionCliError(f"--weights {folder} is not a folder; pass a weights folder")
+    from exolift.perception.counting import COUNTING_WEIGHTS
+
+    names = [COUNTING_WEIGHTS if h == ev.COUNTING else f"classifier_{h}.pt" for h in args.heads]
+    if all(h == ev.COUNTING for h in args.heads):
+        names.append("classifier_cnn.pt")  # its backbone and the detector come with it
+    for name in ("detector_head.pt", *names):
+        verify_weights(folder / name)  # refuse missing or tampered weights before rendering
+    try:
+        cfg = ev.EvalConfig(
+            views_per_group=args.views_per_group,
+            detector_views=args.detector_views,
+            seed=args.seed,
+            heads=tuple(dict.fromkeys(args.heads)),
+            workers=args.workers,
+            p_generated=float(args.p_generated),
+            arms_prob=float(args.arms_prob),
+        )
+    except InvalidInputError as exc:
+        raise PerceptionCliError(str(exc)) from None
+    _check_out(args, 2_000_000)
+    total = len(ev.GROUPS) * args.views_per_group + args.detector_views
+    with _bar(total, "rendering") as bar, atomic_dir(args.out, overwrite=args.overwrite) as tmp:
+        res = ev.evaluate(cfg, folder, progress=bar.update)
+        ev.write(res, tmp)
+    print(ev.markdown_table(res), end="")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _run_eval_data(args) -> int:
     import torch
 
     from exolift.io import atomic_dir
