@@ -803,7 +803,7 @@ class ExoController:
         ):
             if obj is not None:
                 user = {"name": self.name or type(obj).__name__, "level": level}
-                user.update(checked_parameters(user["name"], obj))
+                user.update(checked_parameters(user["name"], obj, level))
                 if level in ("law", "cascade"):
                     law = {}
         out = {

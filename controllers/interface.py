@@ -43,17 +43,34 @@ class ControllerError(InvalidInputError):
     """A ``--controller`` that cannot be loaded or does not satisfy the interface."""
 
 
-#: Keys of ``summary.json``'s ``controller`` that a user controller's own parameters may not take.
+#: Keys of ``summary.json``'s ``controller`` that a user controller's own parameters may not take:
+#: those exolift writes whatever the level, and those of the paper's parts it keeps beside a
+#: user's (the payload gains and policy, the SEA loop's PID and DOB, the estimator's constants),
+#: which a user's key of the same name would otherwise silently replace.
 RESERVED_PARAMETERS = frozenset(
     {"name", "level", "safety", "rates_hz", "ablations", "motor", "imu", "output", "calibration"}
+    | {"k_pyl", "payload_policy", "pid", "dob", "complementary_alpha", "derivative_tau_s"}
 )
 
 
-def checked_parameters(name: str, obj) -> dict:
+def reserved_parameters(level: str | None = None) -> frozenset:
+    """:data:`RESERVED_PARAMETERS`, and for a user ``policy`` or ``torque_loop`` (which run
+    under the paper's law) the paper's law parameters too (``LawParams``' fields), which
+    ``summary.json``'s ``controller`` then lists beside the user's."""
+    if level not in ("policy", "torque_loop"):
+        return RESERVED_PARAMETERS
+    import dataclasses
+
+    from exolift.controllers.law import LawParams  # (law.py imports this module)
+
+    return RESERVED_PARAMETERS | {f.name for f in dataclasses.fields(LawParams)}
+
+
+def checked_parameters(name: str, obj, level: str | None = None) -> dict:
     """``obj``'s :func:`controller_parameters`, refused when one of them would overwrite
-    exolift's own keys (:data:`RESERVED_PARAMETERS`)."""
+    exolift's own keys (:func:`reserved_parameters` of the controller's ``level``)."""
     own = controller_parameters(obj)
-    bad = sorted(RESERVED_PARAMETERS & set(own))
+    bad = sorted(reserved_parameters(level) & set(own))
     if bad:
         raise ControllerError(
             f"controller {name}: parameter name(s) {', '.join(bad)} are exolift's own in "

@@ -310,6 +310,8 @@ class MotorModel:
             return 0.0
         n = self.cog_n_out
         x = n * delta_out
+        if not (math.isfinite(x) and math.isfinite(angle_out)):  # an absurd speed: no ripple
+            return 0.0
         if abs(x) < 1e-6:
             return self.cog_out * math.sin(n * (angle_out + 0.5 * delta_out))
         a = n * angle_out
@@ -326,6 +328,13 @@ class MotorModel:
         the output speed the motor encoder reports (counts differenced over ``dt``)."""
         if angle_out is None:  # the speed held over the last tick
             angle_out = self.angle_out + self._omega_prev * dt
+        if not math.isfinite(angle_out) or (
+            self.motor_step_out and not math.isfinite(angle_out / self.motor_step_out)
+        ):
+            # the angle overflowed (absurd speeds held): the encoder reports no speed, which
+            # the cascade's sensor checks refuse, and the rotor angle stays at its last value
+            self._omega_prev = 0.0
+            return float("nan")
         self.angle_out = angle_out
         self._omega_prev = omega_out if math.isfinite(omega_out) else 0.0
         if not self.motor_step_out:

@@ -229,3 +229,28 @@ def test_dob_rejects_a_step_disturbance_with_the_non_idealities():
         res[dob] = float(np.sqrt(np.mean((out[m, 1] - out[m, 2]) ** 2)))
     # measured: 0.080 Nm with the DOB, 0.319 Nm without
     assert res[True] < 0.35 * res[False]
+
+
+def test_the_motor_model_survives_absurd_speeds_without_raising():
+    """Speeds near the float limit (a broken encoder) overflow the integrated rotor angle: the
+    encoder then reports no speed (NaN, which the cascade's sensor checks refuse) and cogging
+    adds no ripple, instead of raising in floor() or cos()."""
+    import math
+
+    from exolift.controllers.cascade import ExoController
+
+    c = ExoController(physics_dt=0.001, log=False)
+    for v in [5.9e307] * 30 + [1.0] * 5 + [float("inf")] * 3 + [-1e308] * 30:
+        out = c.step(
+            0.001 * c._tick,
+            {
+                "imu_gyro": [0, 0, 0],
+                "imu_accel": [0, 0, 9.81],
+                "sea_deflection": 0.01,
+                "motor_velocity": v,
+            },
+        )
+        assert math.isfinite(out) and abs(out) <= c.sea.motor.imax
+    m = c.sea.motor
+    assert m.cogging_torque(float("inf"), 1.0) == 0.0
+    assert math.isnan(m.advance(0.0, 0.001, float("inf")))

@@ -479,3 +479,40 @@ def test_controller_trial_through_a_spawned_worker(plugin, tmp_path, monkeypatch
     assert s["condition"] == "mylab_ctl:HalfLaw" and s["base_condition"] == "strong"
     assert s["controller"]["name"] == "mylab_ctl:HalfLaw" and s["controller"]["k"] == 10.0
     assert math.isfinite(s["metrics"]["exo_hip_torque_peak_nm"])
+
+
+def test_no_user_parameter_can_replace_a_key_exolift_writes():
+    """Every key ExoController.parameters() writes beside a user controller's (at each level)
+    is reserved, so a user's parameter of that name is refused instead of replacing it."""
+
+    class Proportional:  # a user torque loop
+        def motor_current_a(self, tau_ref: float, tau_spring: float, speed: float) -> float:
+            return 0.1 * (tau_ref - tau_spring)
+
+        def reset(self, tau0: float) -> None:
+            return None
+
+        def parameters(self) -> dict:
+            return {"kp_a_per_nm": 0.1}
+
+    class Half:  # a user payload policy
+        def gain(self, k: int) -> float:
+            return 0.5
+
+        def parameters(self) -> dict:
+            return {"g": 0.5}
+
+    for level, kw in (
+        ("law", {"law": PaperLaw(LawParams())}),
+        ("policy", {"user_policy": Half()}),
+        ("torque_loop", {"torque_loop": Proportional()}),
+    ):
+        c = ExoController(physics_dt=0.001, name=f"mylab:{level}", **kw)
+        p = c.parameters()
+        own = set(p) - {"name", "level"} - set(itf.controller_parameters(kw[next(iter(kw))]))
+        reserved = itf.reserved_parameters(level)
+        assert own <= reserved, (level, own - reserved)
+    # a user policy's parameter named like the paper's law's (which it runs under) is refused
+    clash = type("P", (), {"gain": lambda s, k: 1.0, "parameters": lambda s: {"k_theta": 1}})()
+    with pytest.raises(itf.ControllerError, match="k_theta"):
+        ExoController(physics_dt=0.001, name="mylab:P", user_policy=clash).parameters()

@@ -472,22 +472,26 @@ def test_cascade_watchdog_on_missing_stale_nonfinite():
     assert ref[-1] > 0.0  # back up after recovery
 
 
-@settings(max_examples=200, deadline=None)
-@given(
-    st.lists(
-        st.tuples(
-            st.floats(allow_nan=True, allow_infinity=True),
-            st.floats(allow_nan=True, allow_infinity=True),
-            st.floats(allow_nan=True, allow_infinity=True),
-            st.floats(allow_nan=True, allow_infinity=True),
-        ),
-        min_size=1,
-        max_size=40,
+#: Any sensor values, NaN and infinities included: (gyro, accel, deflection, motor speed) ticks.
+_SENSOR_SEQ = st.lists(
+    st.tuples(
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.floats(allow_nan=True, allow_infinity=True),
     ),
-    st.sampled_from([(), ("sea",), ("dob",)]),
+    min_size=1,
+    max_size=40,
 )
+
+
+@settings(max_examples=200, deadline=None)
+@given(_SENSOR_SEQ, st.sampled_from([(), ("sea",), ("dob",)]))
 def test_cascade_output_finite_and_within_limits_whatever_the_inputs(seq, abl):
-    c = ExoController(physics_dt=0.001, ablations=abl, log=False)
+    # the ideal actuator: the power envelope is checked against the true speed here; with the
+    # class-value motor the driver limits power on its encoder's speed, a tick behind
+    # (test_cascade_with_the_class_value_motor_stays_finite_and_within_current)
+    c = ExoController(physics_dt=0.001, ablations=abl, log=False, motor=MotorParams.ideal())
     for k, (g, a, d, v) in enumerate(seq * 3):
         out = c.step(
             k * 0.001,
@@ -505,4 +509,25 @@ def test_cascade_output_finite_and_within_limits_whatever_the_inputs(seq, abl):
             assert abs(out) <= 12.0
             if math.isfinite(v):
                 assert abs(out * 3.6 * v) <= 120.0 * (1 + 1e-9)
+        assert abs(c.tau_ref) <= 30.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(seq=_SENSOR_SEQ, abl=st.sampled_from([(), ("dob",), ("velocity_term",)]))
+def test_cascade_with_the_class_value_motor_stays_finite_and_within_current(seq, abl):
+    """The default (class-value) motor under any sensor values: finite, within its current
+    limit, the torque reference within the device's limit (friction and cogging of absurd
+    speeds and angles must not raise)."""
+    c = ExoController(physics_dt=0.001, ablations=abl, log=False)
+    for k, (g, a, d, v) in enumerate(seq * 3):
+        out = c.step(
+            k * 0.001,
+            {
+                "imu_gyro": [g, g, g],
+                "imu_accel": [a, 0.0, a],
+                "sea_deflection": d,
+                "motor_velocity": v,
+            },
+        )
+        assert math.isfinite(out) and abs(out) <= 12.0
         assert abs(c.tau_ref) <= 30.0

@@ -272,7 +272,10 @@ def test_sea_nominal_plant_and_pd_placement():
     assert (b + K * g.kd) / (2 * math.sqrt(J * K * (1 + g.kp))) == pytest.approx(0.70, abs=0.01)
     assert m.torque_per_amp == pytest.approx(3.6, rel=1e-12)
     assert m.max_rotor_speed_rad_s / m.gear_ratio == pytest.approx(6.1, abs=0.05)  # docs: 6.1
-    assert m.is_ideal  # docs: all non-idealities off by default
+    # docs/controllers.md: the class-value non-idealities are on by default (a real device
+    # has them); MotorParams.ideal() turns them off
+    assert not m.is_ideal and m == MotorParams.class_values()
+    assert MotorParams.ideal().is_ideal
 
 
 def _dob_filters(dt):

@@ -257,7 +257,7 @@ def check_controller(opts: TrialOptions, condition: str | None = None) -> dict:
             f"--controller {opts.controller} and the prescribed drive exclude each other; drop one"
         )
     check_ablations(level, opts.ablations)
-    params = checked_parameters(f"--controller {opts.controller}", user)
+    params = checked_parameters(f"--controller {opts.controller}", user, level)
     try:
         json.dumps(params, allow_nan=True)
     except (TypeError, ValueError) as exc:
