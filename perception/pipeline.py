@@ -36,12 +36,14 @@ import numpy as np
 from exolift.errors import ExoliftError
 from exolift.perception.crops import crop_square
 from exolift.perception.hipview import match_detections, scene_boxes
-from exolift.perception.models import default_weights_dir, load_models
+from exolift.perception.models import DETECTOR_WEIGHTS, default_weights_dir, load_models
 from exolift.perception.selection import CONFIDENCE_THRESHOLD, LATCH_DISTANCE_M, select
 from exolift.perception.sensors import DEFAULT_RGB_SIZE, RGB_CAMERA, HipSensors, ToFModel
 from exolift.sim.boxes import payload_class
 
 __all__ = [
+    "CLASSIFIER_HEADS",
+    "DETECTOR_HEADS",
     "ConfusionPerception",
     "OraclePerception",
     "PerceptionError",
@@ -54,6 +56,16 @@ _EPS_T = 1e-9
 
 #: returned by ``_process``: a trigger, but no new decision (neither re-arm nor decide)
 HOLD = ("hold",)
+
+COUNTING_HEAD = "counting"
+#: Payload classifier heads of :class:`VisionPipeline`: the paper's two (``classifier_<head>.pt``,
+#: temperature from ``calibration.json``) and the item-density counting model
+#: (:mod:`perception.counting`, ``counting_density.pt``; its class probabilities come from
+#: N(mass, sigma) with sigma the validation RMSE, already calibrated: temperature 1).
+CLASSIFIER_HEADS = ("cnn", "attention", COUNTING_HEAD)
+#: Detector heads of :class:`VisionPipeline` -> weights file: the shipped one and the one
+#: retrained on domain-randomised frames (docs/perception.md, "Detector head retrained ...").
+DETECTOR_HEADS = {"shipped": DETECTOR_WEIGHTS, "dr": "detector_head_dr.pt"}
 
 
 class PerceptionError(ExoliftError):
@@ -391,7 +403,12 @@ class VisionPipeline(_Perception):
         weights: folder of trained weights (default: the shipped ``assets/perception``).
         rgb_size: RGB resolution for detection, px.
         head: payload classifier head, ``"cnn"`` (default: the better one on the validation
-            split in metrics.json) or ``"attention"`` (the paper's better one).
+            split in metrics.json), ``"attention"`` (the paper's better one) or
+            ``"counting"`` (the item-density model, :class:`perception.counting.CountingModel`:
+            same crop and geometry, its probabilities already calibrated, temperature 1; the
+            abstain rule is unchanged).
+        detector: detector head, ``"shipped"`` (default, ``detector_head.pt``) or ``"dr"``
+            (retrained on domain-randomised frames, ``detector_head_dr.pt``).
         threshold: detector confidence threshold.
         tof: the ToF model (noise seeded from ``seed``).
         selection: ``"robust"`` (default, the rules above) or ``"paper"`` (the paper's: median
@@ -400,7 +417,7 @@ class VisionPipeline(_Perception):
         abstain_threshold: top calibrated probability below which the decision abstains
             (``robust`` only; 0 never abstains).
         temperature: softmax temperature (default: the fitted one in ``calibration.json``, 1
-            where none fits the classifier file).
+            where none fits the classifier file; not accepted with ``head="counting"``).
 
     Attributes:
         last_frame: after each processed frame, ``{"t_s", "rgb", "depth_m", "boxes", "scores",
@@ -419,6 +436,7 @@ class VisionPipeline(_Perception):
         weights: str | Path | None = None,
         rgb_size: tuple[int, int] = DEFAULT_RGB_SIZE,
         head: str = "cnn",
+        detector: str = "shipped",
         threshold: float = CONFIDENCE_THRESHOLD,
         tof: ToFModel | None = None,
         crop_scale: int = 2,
@@ -438,13 +456,43 @@ class VisionPipeline(_Perception):
 
         if selection not in ("robust", "paper"):
             raise PerceptionError(f"selection must be 'robust' or 'paper', got {selection!r}")
+        if head not in CLASSIFIER_HEADS:
+            raise PerceptionError(
+                f"head = {head!r} is not a classifier head; use one of "
+                f"{', '.join(CLASSIFIER_HEADS)}"
+            )
+        if detector not in DETECTOR_HEADS:
+            raise PerceptionError(
+                f"detector = {detector!r} is not a detector head; use one of "
+                f"{', '.join(DETECTOR_HEADS)}"
+            )
+        counting = head == COUNTING_HEAD
+        if counting and temperature is not None:
+            raise PerceptionError(
+                f"temperature = {temperature!r} does not apply to head 'counting' (its "
+                "probabilities are calibrated already); leave temperature unset"
+            )
         folder = Path(weights) if weights is not None else default_weights_dir()
-        self.detector, self.classifier = load_models(folder, head=head)
+        self.counter = None
+        self._mass_kg = math.nan
+        if counting or detector != "shipped":
+            self.detector = _load_detector(folder, DETECTOR_HEADS[detector])
+            if counting:
+                from exolift.perception.counting import CountingModel
+
+                self.counter, self.classifier = CountingModel(folder), None
+            else:
+                self.classifier = _load_classifier(folder, head)
+        else:  # the defaults: exactly as before the head choice
+            self.detector, self.classifier = load_models(folder, head=head)
         self.head = head
+        self.detector_head = detector
         self.selection = selection
         self.robust = selection == "robust"
         self.watch_after_latch = self.robust
-        if temperature is None:
+        if counting:
+            temperature, self.calibrated = 1.0, True
+        elif temperature is None:
             temperature, self.calibrated = load_temperature(folder, head)
         else:
             self.calibrated = True
@@ -489,6 +537,10 @@ class VisionPipeline(_Perception):
         hi = self.sensors.render_rgb(data, (w * self.crop_scale, h * self.crop_scale))
         crop = crop_square(hi, box * self.crop_scale, 128)
         geom = geom_features([d * (box[2] - box[0]) / f], [d * (box[3] - box[1]) / f], [d])
+        if self.counter is not None:
+            mass, prob = self.counter.predict(crop[None], geom)
+            self._mass_kg = float(mass[0])
+            return np.asarray(prob[0], dtype=np.float64), crop
         with torch.no_grad():
             logits = self.classifier(crops_to_input(crop[None]), geom)[0].numpy()
         z = logits.astype(np.float64) / self.temperature
@@ -506,7 +558,14 @@ class VisionPipeline(_Perception):
             return None
         box = boxes[sel.index]
         if tr is None or _iou(tr["box"], box) < TRACK_IOU:
-            tr = self._track = {"box": box, "depths": [], "probs": [], "misses": 0, "t0": t_s}
+            tr = self._track = {
+                "box": box,
+                "depths": [],
+                "probs": [],
+                "masses": [],
+                "misses": 0,
+                "t0": t_s,
+            }
         tr["box"] = box
         tr["misses"] = 0
         tr["depths"].append(float(dist[sel.index]))
@@ -559,6 +618,8 @@ class VisionPipeline(_Perception):
         if d <= CLASSIFY_FROM_M and not sel.cut:
             prob, crop = self._classify(data, boxes[sel.index], d)
             tr["probs"].append(prob)
+            if self.counter is not None:
+                tr["masses"].append(self._mass_kg)
         trigger = sel.trigger and sustained_approach(tr["depths"])
         if not trigger:
             # near but not (yet) a latch: hold the re-arm until a frame with nothing near
@@ -588,6 +649,7 @@ class VisionPipeline(_Perception):
                 "temperature": self.temperature,
                 "calibrated": self.calibrated,
                 "redecision": redecision,
+                **self._heads_record(tr["masses"]),
             },
         )
 
@@ -610,10 +672,41 @@ class VisionPipeline(_Perception):
                 "distance_m": d,
                 "probabilities": prob.tolist(),
                 "score": float(scores[sel.index]),
+                **self._heads_record([self._mass_kg] if self.counter is not None else []),
             },
         )
+
+    def _heads_record(self, masses) -> dict:
+        """The heads in use, and the counting model's mean mass estimate, for the decision."""
+        out = {"head": self.head, "detector": self.detector_head}
+        if masses:
+            out["mass_kg"] = float(np.mean(masses))
+        return out
 
     def _match(self, data: mujoco.MjData, box: np.ndarray) -> str | None:
         """The scene box whose centre projects into the detection (nearest to its centre);
         used for scoring only (it reads the scene's truth)."""
         return match_detections(self.sensors, data, self.boxes, np.asarray(box)[None])[0]
+
+
+def _load_detector(folder: Path, filename: str):
+    """The detector with the head in ``folder/filename`` (checksum-verified, as
+    :func:`perception.models.load_models` loads the shipped one)."""
+    from exolift.perception.backbones import load_backbone
+    from exolift.perception.detector import Detector, DetectorHead
+    from exolift.perception.models import _state
+
+    det_head = DetectorHead()
+    det_head.load_state_dict(_state(Path(folder) / filename))
+    return Detector(load_backbone("efficientnet_lite0", upto="s16"), det_head)
+
+
+def _load_classifier(folder: Path, head: str):
+    """The payload classifier ``classifier_<head>.pt`` (as :func:`load_models` builds it)."""
+    from exolift.perception.backbones import load_backbone
+    from exolift.perception.classifier import PayloadClassifier, make_head
+    from exolift.perception.models import _state
+
+    cls_head = make_head(head)
+    cls_head.load_state_dict(_state(Path(folder) / f"classifier_{head}.pt"))
+    return PayloadClassifier(load_backbone("efficientnet_lite0", upto="head"), cls_head).eval()

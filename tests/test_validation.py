@@ -158,7 +158,7 @@ _OPTION_KEYS = [f.name for f in fields(TrialOptions) if f.name not in ("law", "f
 CONFIG_KEYS = (
     [("motion", f.name) for f in fields(MotionParams)]
     + [("law", k) for k in ("k_theta", "k_v", "alpha_e", "omega_e", "a_e", "eps")]
-    + [("perception", k) for k in ("mode", "latency_s", "jitter_s", "dropout")]
+    + [("perception", k) for k in ("mode", "latency_s", "jitter_s", "dropout", "head", "detector")]
     + [("imu", "noise")]
     + [("trial", k) for k in (*SPEC_TRIAL_KEYS, *_OPTION_KEYS)]
 )

@@ -39,6 +39,19 @@ def add_parser(sub) -> None:
         help="payload class source for adaptive trials (default: oracle)",
     )
     p.add_argument(
+        "--perception-head",
+        choices=("cnn", "attention", "counting"),
+        default=None,
+        help="classifier head of the vision pipeline (vision, fused; default cnn, or "
+        "[perception] head)",
+    )
+    p.add_argument(
+        "--perception-detector",
+        choices=("shipped", "dr"),
+        default=None,
+        help="detector head of the vision pipeline (default shipped, or [perception] detector)",
+    )
+    p.add_argument(
         "--ablate",
         action="append",
         default=[],
@@ -85,6 +98,10 @@ def _run_trial(args) -> int:
     changes = {}
     if args.perception:
         changes["perception"] = args.perception
+    if args.perception_head:
+        changes["perception_head"] = args.perception_head
+    if args.perception_detector:
+        changes["perception_detector"] = args.perception_detector
     if args.ablate:
         changes["ablations"] = tuple(dict.fromkeys([*opts.ablations, *args.ablate]))
     if args.video:

@@ -13,6 +13,7 @@ from exolift.controllers.faults import FaultSpec, parse_faults
 from exolift.controllers.law import _LAW_RULES, LawParams
 from exolift.errors import ExoliftError
 from exolift.experiments.trial.spec import _SPEC_RULES, TrialError, TrialInputError, TrialSpec
+from exolift.perception.pipeline import CLASSIFIER_HEADS, DETECTOR_HEADS
 from exolift.sim.motion import _MOTION_RULES, MotionParams
 from exolift.validate import boolean, check_fields, choice, number, shown, string_list
 from exolift.vocabulary import ABLATIONS, PERCEPTION_MODES
@@ -39,6 +40,11 @@ class TrialOptions:
     perception_latency_s: float = 0.1
     perception_jitter_s: float = 0.0
     perception_dropout: float = 0.0
+    #: payload classifier head of the vision pipeline (``[perception] head``; ``vision`` and
+    #: ``fused``): cnn, attention or counting (:data:`perception.pipeline.CLASSIFIER_HEADS`)
+    perception_head: str = "cnn"
+    #: detector head of the vision pipeline (``[perception] detector``): shipped or dr
+    perception_detector: str = "shipped"
     confusion_matrix: tuple = DEFAULT_CONFUSION
     ablations: tuple[str, ...] = ()
     drive: str = "controller"  # or "prescribed": ideal hip torque, peak_nm * sin(trunk flexion)
@@ -186,6 +192,12 @@ _OPTION_RULES = {
     "perception_latency_s": _num(ge=0.0, le=5.0, why="s; a lift takes about 2 s"),
     "perception_jitter_s": _num(ge=0.0, le=5.0, why="s; a lift takes about 2 s"),
     "perception_dropout": _num(ge=0.0, le=1.0, why="a probability"),
+    "perception_head": lambda k, v: choice(
+        k, v, CLASSIFIER_HEADS, what="classifier head", error=TrialInputError
+    ),
+    "perception_detector": lambda k, v: choice(
+        k, v, tuple(DETECTOR_HEADS), what="detector head", error=TrialInputError
+    ),
     "confusion_matrix": _confusion,
     "ablations": lambda k, v: string_list(k, v, ABLATIONS, error=TrialInputError),
     "drive": lambda k, v: choice(
@@ -234,7 +246,8 @@ def load_config(path: str | Path, base: TrialOptions | None = None) -> TrialConf
     """A TOML file's options and spec settings (unknown sections or keys name themselves).
 
     Sections ``[motion]`` (:class:`MotionParams`), ``[law]`` (:class:`LawParams`), ``[imu]``
-    (``noise``), ``[perception]`` (``mode``, ``latency_s``, ``jitter_s``, ``dropout``) and
+    (``noise``), ``[perception]`` (``mode``, ``latency_s``, ``jitter_s``, ``dropout``,
+    ``head``, ``detector``) and
     ``[trial]`` (the fields of :class:`TrialOptions` and :data:`SPEC_TRIAL_KEYS`),
     ``[controller]`` (keyword arguments of ``--controller``'s factory; or one
     ``[controller."package.module:Factory"]`` sub-table per controller).
@@ -301,6 +314,8 @@ _SECTION_KEYS = {
         "perception_latency_s",
         "perception_jitter_s",
         "perception_dropout",
+        "perception_head",
+        "perception_detector",
     ),
     "imu": ("imu_noise",),
 }

@@ -71,14 +71,15 @@ def _perception(model, opts: TrialOptions, seed: int):
         return pp.OraclePerception(model, **kw)
     if opts.perception == "confusion":
         return pp.ConfusionPerception(model, opts.confusion_matrix, **kw)
+    heads = dict(head=opts.perception_head, detector=opts.perception_detector)
     if opts.perception in ("reactive", "fused"):
         from exolift.perception.fusion import FusedPerception
 
-        vision = pp.VisionPipeline(model, **kw) if opts.perception == "fused" else None
+        vision = pp.VisionPipeline(model, **kw, **heads) if opts.perception == "fused" else None
         return FusedPerception(
             model, vision, seed=int(np.random.default_rng([seed, 7]).integers(2**31))
         )
-    return pp.VisionPipeline(model, **kw)
+    return pp.VisionPipeline(model, **kw, **heads)
 
 
 def analyse(result: TrialResult, opts: TrialOptions, *, calib, perception, wall0: float) -> dict:
@@ -267,7 +268,14 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
             "in_force_at_onset": False,
             "correct_before_onset": False,
         }
-        for key in ("distance_m", "frames_averaged", "redecision", "agreement", "vision_class"):
+        for key in (
+            "distance_m",
+            "frames_averaged",
+            "redecision",
+            "agreement",
+            "vision_class",
+            "mass_kg",
+        ):
             if key in dec:
                 entry[key] = dec[key]
         if "probabilities" in dec:
@@ -307,6 +315,8 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
     return {
         "mode": opts.perception,
         "latency_s": opts.perception_latency_s,
+        "head": opts.perception_head,
+        "detector": opts.perception_detector,
         "decisions": decisions,
         "lifts": n_lifts,
         "accuracy": n_correct / n_lifts if n_lifts else None,
