@@ -91,6 +91,7 @@ def test_control_loop_overrun_stops_with_ss1_within_the_limits():
     assert row["peak_rate_nm_s"] <= LIM.max_torque_rate_nm_s  # the drop too
 
 
+@pytest.mark.slow  # a short trial each (~10 s idle); CI keeps the overrun and the flipped IMU
 def test_motor_disconnect_is_the_documented_exception_at_its_physical_bound():
     """An open winding carries no current: no controlled stop and no braking. The spring's
     torque is released against the free rotor; its rate is bounded by tau0 sqrt(K/J) (the
@@ -106,6 +107,7 @@ def test_motor_disconnect_is_the_documented_exception_at_its_physical_bound():
     assert "| exception |" in safety.markdown([row])
 
 
+@pytest.mark.slow  # a short trial each (~10 s idle); CI keeps the overrun and the flipped IMU
 def test_motor_derate_is_the_documented_exception_at_its_physical_bound():
     """A step to 30 % of the torque constant releases 70 % of the spring's torque at once;
     the loop, saturated at 12 A at a third of its gain, cannot damp the rebound: bounded by
