@@ -485,14 +485,9 @@ _SENSOR_SEQ = st.lists(
 )
 
 
-@settings(max_examples=200, deadline=None)
-@given(_SENSOR_SEQ, st.sampled_from([(), ("sea",), ("dob",)]))
-def test_cascade_output_finite_and_within_limits_whatever_the_inputs(seq, abl):
-    # the ideal actuator: the power envelope is checked against the true speed here; with the
-    # class-value motor the driver limits power on its encoder's speed, a tick behind
-    # (test_cascade_with_the_class_value_motor_stays_finite_and_within_current)
-    c = ExoController(physics_dt=0.001, ablations=abl, log=False, motor=MotorParams.ideal())
-    for k, (g, a, d, v) in enumerate(seq * 3):
+def _drive(c, seq):
+    """Step the cascade ``c`` through ``seq``'s sensor ticks at 1 kHz: ``(output, speed)``."""
+    for k, (g, a, d, v) in enumerate(seq):
         out = c.step(
             k * 0.001,
             {
@@ -502,6 +497,17 @@ def test_cascade_output_finite_and_within_limits_whatever_the_inputs(seq, abl):
                 "motor_velocity": v,
             },
         )
+        yield out, v
+
+
+@settings(max_examples=200, deadline=None)
+@given(_SENSOR_SEQ, st.sampled_from([(), ("sea",), ("dob",)]))
+def test_cascade_output_finite_and_within_limits_whatever_the_inputs(seq, abl):
+    # the ideal actuator: the power envelope is checked against the true speed here; with the
+    # class-value motor the driver limits power on its encoder's speed, a tick behind
+    # (test_cascade_with_the_class_value_motor_stays_finite_and_within_current)
+    c = ExoController(physics_dt=0.001, ablations=abl, log=False, motor=MotorParams.ideal())
+    for out, v in _drive(c, seq * 3):
         assert math.isfinite(out)
         if abl == ("sea",):
             assert abs(out) <= 30.0
@@ -519,15 +525,6 @@ def test_cascade_with_the_class_value_motor_stays_finite_and_within_current(seq,
     limit, the torque reference within the device's limit (friction and cogging of absurd
     speeds and angles must not raise)."""
     c = ExoController(physics_dt=0.001, ablations=abl, log=False)
-    for k, (g, a, d, v) in enumerate(seq * 3):
-        out = c.step(
-            k * 0.001,
-            {
-                "imu_gyro": [g, g, g],
-                "imu_accel": [a, 0.0, a],
-                "sea_deflection": d,
-                "motor_velocity": v,
-            },
-        )
+    for out, _ in _drive(c, seq * 3):
         assert math.isfinite(out) and abs(out) <= 12.0
         assert abs(c.tau_ref) <= 30.0

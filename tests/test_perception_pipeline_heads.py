@@ -4,7 +4,6 @@ detector ``shipped | dr``, validated at the door; ``counting`` routes the crop t
 
 from __future__ import annotations
 
-import math
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -19,21 +18,8 @@ import exolift.perception.pipeline as pp  # noqa: E402
 from exolift.experiments.trial.options import TrialOptions, load_config  # noqa: E402
 from exolift.experiments.trial.spec import TrialError, TrialInputError  # noqa: E402
 from exolift.perception.classifier import geom_features  # noqa: E402
-from exolift.perception.dataset import _rig_quat, rig_spec  # noqa: E402
 from exolift.perception.models import DETECTOR_WEIGHTS, WeightsError  # noqa: E402
-from exolift.sim.boxes import BoxPlacement, load_catalogue  # noqa: E402
-
-
-def _box_ahead_rig():
-    """A 15 kg translucent box 1.6 m ahead of the hip camera (as test_perception_models)."""
-    cat = load_catalogue()
-    place = BoxPlacement("h", "clear_wide_60l", cat.layouts_for(15.0, held_out=True)[0], (1.6, 0.0))
-    model = rig_spec(boxes=[place]).compile()
-    data = mujoco.MjData(model)
-    data.mocap_pos[0] = (0.0, 0.0, 0.9)
-    data.mocap_quat[0] = _rig_quat(0.0, math.radians(5), 0.0)
-    mujoco.mj_forward(model, data)
-    return model, data
+from tests.test_perception_models import _box_ahead_rig  # noqa: E402
 
 
 # -- options at the door ----------------------------------------------------------------------
