@@ -368,13 +368,19 @@ class Monitors:
         self._d_prev, self._q_prev = d_enc, d_red
         if not enc_ok and not red_ok:
             return None, out
+        # an encoder found faulty stays out (latched) also while the other one is unusable:
+        # then there is no trusted deflection, and the cascade falls back
         if d_red is None or not red_ok:
-            self.distrust = "motor" if d_red is not None else None
+            if self.distrust == "spring":
+                return None, out
             if d_red is not None:
+                self.distrust = "motor"
                 out.add("motor_encoder_stale")
             self._d_trust = d_enc
             return d_enc, out
         if not enc_ok:
+            if self.distrust == "motor":
+                return None, out
             self.distrust = "spring"
             self._d_trust = d_red
             return d_red, out
