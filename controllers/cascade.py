@@ -658,7 +658,7 @@ class ExoController:
         step = self._ss1_rate_a * dt
         i = self._i_drive
         i = 0.0 if not math.isfinite(i) or abs(i) <= step else i - math.copysign(step, i)
-        if not motor.ideal:
+        if not motor.ideal and dt > 0.0:  # (no time passed: the encoder has nothing to count)
             motor.advance(w, dt)
         i, flags = motor.limit(i, w)
         self._i_drive = i

@@ -528,3 +528,24 @@ def test_cascade_with_the_class_value_motor_stays_finite_and_within_current(seq,
     for out, _ in _drive(c, seq * 3):
         assert math.isfinite(out) and abs(out) <= 12.0
         assert abs(c.tau_ref) <= 30.0
+
+
+def test_a_safe_stop_survives_ticks_at_the_same_time_stamp():
+    """The driver's Safe Stop 1 ramps by the time since its last tick; ticks repeated at one
+    time stamp (a frozen simulation, `exolift bench` stepping the cascade on one state) advance
+    nothing and must not divide by zero. On the SEA bench a 0.2 rad motor angle winds the
+    spring to 300 Nm/rad x 0.2 rad = 60 Nm: over-torque, a cut, and the stop."""
+    import mujoco
+
+    from exolift.controllers.imu import ImuConfig
+    from exolift.controllers.testbench import sea_bench
+
+    m = sea_bench()
+    d = mujoco.MjData(m)
+    d.qpos[m.jnt_qposadr[m.joint("motor").id]] = 0.2
+    mujoco.mj_forward(m, d)
+    c = ExoController(physics_dt=m.opt.timestep, imu_config=ImuConfig.ideal())
+    c.bind(m)
+    outs = [c.step_mujoco(m, d) for _ in range(100)]  # data.time never moves
+    assert all(math.isfinite(o) and abs(o) <= c.sea.motor.imax for o in outs)
+    assert any(f["cause"] == "detect:over_torque" for f in c.faults)
