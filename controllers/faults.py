@@ -101,6 +101,14 @@ def _number(where: str, key: str, value, *, minimum: float | None, strict: bool)
     return v
 
 
+#: ``value`` of the kinds whose value has a meaning that bounds it: ``(low, high, the fix)``.
+VALUE_RANGES = {
+    "derate": (0.0, 1.0, "the fraction of the commanded torque the motor still delivers, 0 to 1"),
+    "noise": (0.0, math.inf, "the noise's standard deviation, >= 0"),
+    "overrun": (0.0, math.inf, "the overrun in s, >= 0 (0: the default 20 ms)"),
+}
+
+
 def parse_faults(tables: Sequence[Mapping], *, source: str = "config") -> tuple[FaultSpec, ...]:
     """Check ``[[faults]]`` tables and return their :class:`FaultSpec` records.
 
@@ -141,6 +149,12 @@ def parse_faults(tables: Sequence[Mapping], *, source: str = "config") -> tuple[
         start = _number(where, "start_s", table["start_s"], minimum=0.0, strict=False)
         duration = _number(where, "duration_s", table["duration_s"], minimum=0.0, strict=True)
         value = _number(where, "value", table.get("value", 0.0), minimum=None, strict=False)
+        rule = VALUE_RANGES.get(kind)
+        if rule is not None and not rule[0] <= value <= rule[1]:
+            raise InvalidInputError(
+                f"{where}: value = {table.get('value', 0.0)!r} is out of range for {kind!r}: "
+                f"give {rule[2]}"
+            )
         out.append(FaultSpec(target, kind, start, duration, value))
     return tuple(out)
 
