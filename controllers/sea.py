@@ -132,6 +132,23 @@ class MotorParams:
     def __post_init__(self) -> None:
         from exolift.errors import ExoliftError
 
+        for name in (
+            "kt_nm_a",
+            "gear_ratio",
+            "max_current_a",
+            "max_rotor_speed_rad_s",
+            "rated_power_w",
+        ):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not (math.isfinite(v) and v > 0)
+            ):
+                raise ExoliftError(
+                    f"MotorParams.{name}={v!r} must be a finite number > 0 (a motor's rating; "
+                    "sim/exo.py has the class values)"
+                )
         for name in NON_IDEAL_FIELDS:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):

@@ -716,3 +716,20 @@ def test_parameters_name_every_gain_and_both_models():
         "motor": MotorParams().as_dict(),
     }
     assert p["sea_kp"] == 6.0 and p["motor"]["cogging_nm"] == X.MOTOR_COGGING_NM
+
+
+@pytest.mark.parametrize(
+    "name", ["kt_nm_a", "gear_ratio", "max_current_a", "max_rotor_speed_rad_s", "rated_power_w"]
+)
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), True, "3"])
+def test_a_motor_rating_must_be_a_finite_positive_number(name, bad):
+    """Ratings a division or a clamp uses (kt and gear divide, max_current clamps: -1 A would
+    reverse every command) are refused when built, one line naming the field and the value."""
+    import dataclasses
+
+    from exolift.errors import ExoliftError
+
+    with pytest.raises(ExoliftError) as e:
+        dataclasses.replace(MotorParams(), **{name: bad})
+    msg = str(e.value)
+    assert "\n" not in msg and f"MotorParams.{name}={bad!r}" in msg and "> 0" in msg
