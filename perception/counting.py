@@ -29,7 +29,6 @@ Train (about 6 min on one core for ~2500 crops; the data command in ``counting.j
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import time
@@ -267,10 +266,6 @@ class CountingModel:
         return mass, class_probabilities(mass, self.sigma_kg)
 
 
-def _sha(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m exolift.perception.counting",
@@ -294,6 +289,8 @@ def main(argv=None) -> int:
         {k: v.half() if v.is_floating_point() else v for k, v in head.state_dict().items()},
         out / COUNTING_WEIGHTS,
     )
+    from exolift.perception.calibration import _sha
+
     digest = _sha(out / COUNTING_WEIGHTS)
     sums = out / "SHA256SUMS"
     lines = [
