@@ -354,6 +354,8 @@ def test_sb3_policy_runs_as_a_controller_in_a_trial(env, tmp_path):
     sb3 = pytest.importorskip("stable_baselines3")
     torch.set_num_threads(1)
     model = sb3.PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    # a logger with no outputs: SB3's default one makes an empty folder under /tmp per learn()
+    model.set_logger(sb3.common.logger.Logger(None, []))
     model.learn(total_timesteps=64)
     path = tmp_path / "ppo_lift.zip"
     model.save(path)

@@ -76,6 +76,8 @@ def test_stable_baselines3_make_vec_env_and_ppo():
     torch.set_num_threads(1)
     venv = make_vec_env(envs.ENV_ID, n_envs=1, seed=0, env_kwargs=SHORT)
     model = sb3.PPO("MlpPolicy", venv, n_steps=64, batch_size=32, n_epochs=1, seed=0, verbose=0)
+    # a logger with no outputs: SB3's default one makes an empty folder under /tmp per learn()
+    model.set_logger(sb3.common.logger.Logger(None, []))
     model.learn(total_timesteps=256)
     assert model.num_timesteps >= 256
     obs = venv.reset()
