@@ -8,7 +8,8 @@ closed-loop physics steps per second over raw ones. The trial's physics model ha
 the same scene with them (``raw_mj_step_with_muscles_per_s``) is reported beside it.
 
 :func:`human_rate` times the loop with the human's computed torque at 1 kHz against 250 Hz and
-against raw ``mj_step``, interleaved in one process (``human_rate`` in the JSON).
+against raw ``mj_step``, interleaved in one process (``human_rate`` in the JSON);
+:func:`multirate_rate` the 1 ms loop against the multi-rate SEA at 2 ms (``multirate``).
 """
 
 from __future__ import annotations
@@ -106,6 +107,71 @@ def human_rate(*, pairs: int = 3, duration_s: float = 8.0, chunk: int = 100) -> 
     }
 
 
+def multirate_rate(*, pairs: int = 3, duration_s: float = 8.0, chunk_s: float = 0.1) -> dict:
+    """The closed loop at a 1 ms physics step (the reference) against the multi-rate SEA at 2 ms
+    (the rotor and spring on the plant at 1 kHz, controllers/plant.py), interleaved: the two
+    trials (the 30 s trial's settings, one lift cycle; the human's update every physics step,
+    both logged at 250 Hz, a divisor of both rates) advance together in chunks of ``chunk_s``
+    simulated seconds; ``pairs`` such runs, medians. Loop figures count physics steps and
+    simulated time per wall second; the tracking figures (the human's joint-angle RMSE, the
+    SEA's torque RMSE over every 1 kHz tick) are those of the runs (deterministic)."""
+    from exolift.experiments.trial.drives import ControllerDrive, make_drive
+    from exolift.experiments.trial.engine import Trial
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.spec import TrialSpec
+    from exolift.sim.motion import MotionParams
+
+    specs = {
+        key: TrialSpec(
+            protocol="baseline",
+            condition="medium",
+            payload_kg=10.0,
+            motion=MotionParams(cycles=1, duration_s=duration_s),
+            physics_dt_s=dt,
+            log_hz=250.0,
+            human_control_hz=1.0 / dt,
+        )
+        for key, dt in (("1ms", 0.001), ("2ms_multirate", 0.002))
+    }
+    trials = {}
+    for key, spec in specs.items():
+        ctl, _ = make_drive(spec, TrialOptions())
+        trials[key] = Trial(spec, ControllerDrive(ctl))
+    sinks = {}
+    wall = {key: [] for key in trials}
+    for _ in range(pairs):
+        for key, trial in trials.items():
+            trial.start(sink_m=sinks.get(key))
+            sinks[key] = trial.sink_m
+        while not all(t.done for t in trials.values()):
+            for trial in trials.values():
+                for _ in range(int(round(chunk_s / trial.spec.physics_dt_s))):
+                    if trial.done:
+                        break
+                    trial.step()
+        for key, trial in trials.items():
+            wall[key].append(trial._wall)
+    out = {"duration_s": duration_s, "pairs": pairs, "chunk_s": chunk_s}
+    sim_per_s = {}
+    for key, trial in trials.items():
+        w = float(np.median(wall[key]))
+        log = trial.drive.ctl.log_arrays()
+        err = log["tau_spring_nm"] - log["tau_ref_nm"]
+        sim_per_s[key] = trial.k * trial.spec.physics_dt_s / w
+        out[key] = {
+            "physics_dt_s": trial.spec.physics_dt_s,
+            "loop_steps_per_s": trial.k / w,
+            "realtime_factor_loop": sim_per_s[key],
+            "loop_us_per_sim_ms": w / (trial.k * trial.spec.physics_dt_s) * 1e3,
+            "human_tracking_rmse_rad": float(trial.recorder.tracking_rmse()),
+            "sea_tracking_rmse_nm": float(np.sqrt(np.nanmean(err**2))),
+        }
+    runs = np.array(wall["1ms"]) / np.array(wall["2ms_multirate"])
+    out["speedup_2ms_multirate_over_1ms"] = float(np.median(runs))
+    out["speedup_runs"] = [float(x) for x in runs]
+    return out
+
+
 def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3) -> dict:
     from exolift.experiments.trial.drives import ControllerDrive, make_drive
     from exolift.experiments.trial.engine import Trial
@@ -180,6 +246,7 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3)
         "static_opt_frames_per_s": float(len(result.log["time_s"]) / max(post_s, 1e-9)),
         "finite": bool(np.isfinite(d.qpos).all()),
         "human_rate": human_rate(pairs=rate_pairs) if rate_pairs else None,
+        "multirate": multirate_rate(pairs=rate_pairs) if rate_pairs else None,
     }
 
 

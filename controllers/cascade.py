@@ -235,9 +235,13 @@ class ExoController:
         self.limits = limits or SafetyLimits()
         self.keep_log = bool(log)
 
-        self._imu_every = self.rates.every("imu_hz")
-        self._mid_every = self.rates.every("mid_hz")
-        self._sea_every = self.rates.every("sea_hz")
+        # (in controller ticks: physics steps, or SEA sub-steps when multi-rate; Rates.ticks)
+        self._imu_every = self.rates.ticks("imu_hz")
+        self._mid_every = self.rates.ticks("mid_hz")
+        self._sea_every = self.rates.ticks("sea_hz")
+        self._substeps = int(self.rates.sea_substeps)
+        #: multi-rate: the log fields of a physics step's first SEA tick (step_substeps)
+        self.first_tick: tuple | None = None
         imu_dt = 1.0 / self.rates.imu_hz
         self._fault_log = FaultLog()
         self.sea = SeaTorqueLoop(
@@ -751,6 +755,11 @@ class ExoController:
         torque into ``data.qfrc_applied`` of the ``motor`` dof. Call before ``mj_step``."""
         if self._bound is None or self._bound[0] is not model:
             self.bind(model)
+        if self._substeps != 1:
+            raise ExoliftError(
+                f"sea_substeps={self._substeps}: the SEA loop is sub-stepped; call "
+                "step_substeps(model, data, plant) (controllers/plant.py), not step_mujoco"
+            )
         _, g, a, dfl, v, am, al, ar = self._bound
         sd = data.sensordata
         tick = self._tick
@@ -777,6 +786,79 @@ class ExoController:
         else:
             ctrl[am] = act
             data.qfrc_applied[self._motor_dof] = self._passive_nm
+        return out
+
+    def step_substeps(self, model, data, plant, keep_first: bool = False) -> float:
+        """One physics step of the multi-rate mode (``rates.sea_substeps`` SEA ticks per
+        physics step, issue 15); call where :meth:`step_mujoco` is called (after ``mj_step1``).
+
+        ``plant`` (:class:`~controllers.plant.SeaPlant`, bound to ``model`` and taken over)
+        integrates the rotor and spring at the SEA rate against the physics' mean hip angle,
+        extrapolated with its velocity. Each tick sees the plant's sensors as the MuJoCo
+        sensors would read them (``sea_deflection``, ``motor_velocity``, ``motor_angle``,
+        the hip angles; the IMU's at the physics step, where its ticks fall), runs
+        :meth:`_step` (faults, monitors, Safe Stop 1 as at 1 ms) and drives the plant with the
+        winding's current (scaled by a motor fault) and the friction and cogging torque. The
+        hips get the spring's mean torque over the step (its impulse; with the ``sea``
+        ablation plus the ideal torque's mean) through ``exo/ideal_hip_l/r``, half each;
+        ``exo/motor`` and the rotor's applied force stay 0. ``keep_first``: keep the first
+        tick's log fields in :attr:`first_tick` (the state at the physics step's time)."""
+        if self._bound is None or self._bound[0] is not model:
+            self.bind(model)
+        _, g, a, _, _, am, al, ar = self._bound
+        sd = data.sensordata
+        h = self.sea.dt
+        enc = self._enc is not None
+        q_hip, v_hip = plant.hips(data)
+        plant.begin(q_hip, v_hip)
+        t0 = data.time
+        ideal = self._ideal
+        held = 0.0
+        out = self.output
+        for j in range(self._substeps):
+            if self._tick % self._imu_every == 0:
+                gyro = sd[g : g + 3].tolist()
+                accel = sd[a : a + 3].tolist()
+            else:
+                gyro = accel = _ZERO3
+            qm = plant.q
+            ql = q_hip + v_hip * (j * h)
+            out = self._step(
+                t0 + j * h,
+                gyro,
+                accel,
+                qm - ql,
+                plant.w,
+                None,
+                None,
+                qm if enc else None,
+                ql if enc else None,
+            )
+            act = self._plant_i if self.motor_gain == 1.0 else self._plant_i * self.motor_gain
+            if ideal:  # the ideal hip torque; the free rotor still rides on the spring
+                held += act
+                plant.substep(0.0, 0.0)
+            else:
+                plant.substep(act, self._passive_nm)
+            if keep_first and j == 0:
+                self.first_tick = (
+                    self.theta,
+                    self.thd,
+                    self.thdd,
+                    self.tau_cmd,
+                    self.k_pyl,
+                    self.tau_adj,
+                    self.tau_spring,
+                    self.motor_current,
+                    self.dob_estimate,
+                    self.tau_ref,
+                    self.scale,
+                )
+        tau = plant.mean_torque() + held / self._substeps
+        ctrl = data.ctrl
+        ctrl[al] = ctrl[ar] = 0.5 * tau
+        ctrl[am] = 0.0
+        data.qfrc_applied[self._motor_dof] = 0.0
         return out
 
     # -- records -----------------------------------------------------------------------------

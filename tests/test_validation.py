@@ -210,7 +210,7 @@ def _in_range(cfg, section: str, key: str) -> None:
         assert 0 <= o.prescribed_peak_nm <= 200
         if spec:
             s = TrialSpec(**{k: v for k, v in spec.items() if k != "motion"})
-            assert 1e-5 <= s.physics_dt_s <= 1e-3 and 1 <= s.log_hz <= 1 / s.physics_dt_s
+            assert 1e-5 <= s.physics_dt_s <= 2e-3 and 1 <= s.log_hz <= 1 / s.physics_dt_s
             assert isinstance(s.held_out_boxes, bool)
 
 

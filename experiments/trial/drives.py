@@ -23,6 +23,8 @@ from exolift.controllers.law import (
     StaticPolicy,
     policy_for_condition,
 )
+from exolift.controllers.plant import SeaPlant
+from exolift.controllers.rates import Rates
 from exolift.controllers.safety import REACTIONS, FaultLog, SafetyLimits, TorqueLimiter, Watchdog
 from exolift.experiments.trial.calibration import calibrate_subject
 from exolift.experiments.trial.options import TrialOptions
@@ -128,6 +130,10 @@ class ControllerDrive(ExoDrive):
     def __init__(self, controller: ExoController, perception=None) -> None:
         self.ctl = controller
         self.perception = perception
+        #: multi-rate (physics slower than the SEA loop, issue 15): the rotor and spring are
+        #: integrated by a plant at the SEA rate (controllers/plant.py), bound in :meth:`bind`
+        self.multirate = controller.rates.sea_substeps > 1
+        self.plant: SeaPlant | None = None
         self._class = -1
         self._after_release = False
         self._perc_active: set[str] = set()
@@ -138,6 +144,13 @@ class ControllerDrive(ExoDrive):
         super().bind(model, data, trial)
         self.ctl.reset()
         self.ctl.bind(model)
+        if self.multirate:
+            # the rotor and spring leave MuJoCo's dynamics for the plant (once per model: the
+            # trial's model is its own copy, scenario.cached_model); the joint stays compiled
+            if self.plant is None or self.plant.model is not model:
+                self.plant = SeaPlant.from_model(model, self.ctl.sea.dt, prefix=EXO_PREFIX)
+                self.plant.take_over()
+            self.plant.reset_from(data)
         if self.ctl.cascade is not None:  # the trial's context for the cascade's observation
             ref = trial.reference
             self._cycles = [(c.start_s, c.end_s) for c in ref.cycles]
@@ -172,7 +185,11 @@ class ControllerDrive(ExoDrive):
             if k != self._class:
                 self._class = k
                 self.ctl.set_payload_class(k)
-        self.ctl.step_mujoco(self.model, self.data)
+        if self.multirate:
+            tr = self.trial
+            self.ctl.step_substeps(self.model, self.data, self.plant, tr.k % tr.steps_per_log == 0)
+        else:
+            self.ctl.step_mujoco(self.model, self.data)
 
     def _perception_monitors(self, t: float, k: int) -> int:
         """Frame and link health of the perception: on a problem, the safe fallback level."""
@@ -190,6 +207,9 @@ class ControllerDrive(ExoDrive):
 
     def log(self) -> dict[str, float]:
         c = self.ctl
+        if self.multirate and c.first_tick is not None:
+            # the row's time is the physics step's: its first SEA tick, not the last
+            return dict(zip(_MULTIRATE_LOG, c.first_tick + (c.first_tick[9],), strict=True))
         return {
             "theta_est_rad": c.theta,
             "dtheta_est_rad_s": c.thd,
@@ -212,6 +232,23 @@ class ControllerDrive(ExoDrive):
         inj = self.ctl.injector
         return (inj.records() if inj is not None else []) + list(self.ctl.faults)
 
+
+#: The drive's log keys in the order of ``ExoController.first_tick`` (then the limited
+#: reference again, as ``tau_ref_limited_nm``).
+_MULTIRATE_LOG = (
+    "theta_est_rad",
+    "dtheta_est_rad_s",
+    "ddtheta_est_rad_s2",
+    "tau_cmd_nm",
+    "k_pyl",
+    "tau_adj_nm",
+    "tau_spring_nm",
+    "motor_current_a",
+    "dob_estimate_nm",
+    "tau_ref_nm",
+    "watchdog_scale",
+    "tau_ref_limited_nm",
+)
 
 #: ExoController keyword of each user controller level.
 _LEVEL_ARG = {
@@ -299,6 +336,8 @@ def make_drive(spec: TrialSpec, opts: TrialOptions):
     ctl = ExoController(
         opts.law,
         physics_dt=spec.physics_dt_s,
+        # physics slower than the 1 kHz SEA loop: sub-stepped (multi-rate, controllers/plant.py)
+        rates=Rates.multirate(spec.physics_dt_s),
         ablations=opts.ablations,
         imu_config=imu,
         seed=int(np.random.default_rng([spec.seed, 4]).integers(2**31)),

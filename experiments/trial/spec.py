@@ -65,6 +65,9 @@ class TrialSpec:
     subject: Subject = MEAN_SUBJECT
     seed: int = 0
     motion: MotionParams = field(default_factory=MotionParams)
+    #: 0.001 (default); 0.002 runs the multi-rate SEA (its 1 kHz loop sub-stepped against a
+    #: plant of the rotor and spring, controllers/plant.py), with log_hz 100 or 250 and
+    #: human_control_hz <= 500
     physics_dt_s: float = 0.001
     log_hz: float = 200.0
     tracking: TrackingGains = field(default_factory=TrackingGains)
@@ -117,10 +120,11 @@ class TrialSpec:
             )
         steps_per_log = 1.0 / (self.physics_dt_s * self.log_hz)
         if abs(steps_per_log - round(steps_per_log)) > 1e-9 or round(steps_per_log) < 1:
+            eg = "100 or 250" if self.physics_dt_s > 0.001 else "100 or 200"
             raise TrialInputError(
                 f"log_hz = {self.log_hz:g} Hz is not an integer divisor of the physics rate "
                 f"{1 / self.physics_dt_s:g} Hz (physics_dt_s = {self.physics_dt_s:g} s); "
-                "choose e.g. 100 or 200 Hz"
+                f"choose e.g. {eg} Hz"
             )
 
     @property
@@ -135,22 +139,35 @@ class TrialSpec:
         return zlib.crc32(key.encode())
 
 
+#: The multi-rate physics step (issue 15): the 1 kHz SEA loop sub-stepped twice per step
+#: (controllers/plant.py). Not coarser: the grasp welds' solref time constant (5 ms,
+#: scenario.compile_scene) must be at least two physics steps (MuJoCo's ``refsafe`` clamps a
+#: shorter one to two steps, softening the weld), and the 100 Hz IMU and law must fall on
+#: physics steps (3 or 4 ms would put them between).
+MULTIRATE_DT_S = 0.002
+
+
 def _check_physics_dt(key, value):
     """The physics step must host the controllers' 1 kHz SEA loop (an integer number of steps
-    per loop tick; :class:`exolift.controllers.rates.Rates`)."""
+    per loop tick; :class:`exolift.controllers.rates.Rates`), or be the multi-rate step
+    :data:`MULTIRATE_DT_S` (the loop sub-stepped)."""
     dt = number(
         key,
         value,
         error=TrialInputError,
         ge=1e-5,
-        le=1e-3,
-        why="s; the SEA loop runs at 1 kHz, and below 10 us a trial takes hours",
+        le=MULTIRATE_DT_S,
+        why="s; the SEA loop runs at 1 kHz (0.002: sub-stepped), and below 10 us a trial takes "
+        "hours",
     )
+    if abs(dt - MULTIRATE_DT_S) <= 1e-12:
+        return dt
     per_sea = 1.0 / (dt * 1000.0)
     if abs(per_sea - round(per_sea)) > 1e-6 * per_sea:
         raise TrialInputError(
             f"{key} = {dt:g} s gives a physics rate of {1 / dt:g} Hz, not a multiple of the "
-            "controllers' 1000 Hz SEA loop; choose e.g. 0.001 or 0.0005"
+            "controllers' 1000 Hz SEA loop; choose e.g. 0.001 or 0.0005 (or 0.002: the SEA "
+            "loop sub-stepped)"
         )
     return dt
 
