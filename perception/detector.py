@@ -23,6 +23,7 @@ from torch.nn import functional as F
 
 __all__ = [
     "DET_INPUT",
+    "CompiledDetector",
     "Detector",
     "DetectorHead",
     "average_precision",
@@ -261,5 +262,68 @@ class Detector:
         """Detections in one uint8 ``(H, W, 3)`` frame: ``boxes (M, 4)`` px, ``scores (M,)``."""
         f = self.backbone(to_input(rgb))
         heat, reg = self.head(f["s8"], f["s16"])
+        h, w = rgb.shape[:2]
+        return decode(heat, reg, (w, h))[0]
+
+
+class _Net(nn.Module):
+    """Backbone + head as one module (frame tensor -> heat logits, regression)."""
+
+    def __init__(self, backbone: nn.Module, head: DetectorHead) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.head = head
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.backbone(x)
+        return self.head(f["s8"], f["s16"])
+
+
+class CompiledDetector:
+    """A :class:`Detector` traced and frozen for inference (TorchScript): batch norms folded
+    into the convolutions, constants inlined; the same decoding.
+
+    Its heat logits and regression agree with the eager detector's to about 1e-5 (float32
+    rounding of the folded weights; checked in ``tests/test_perception_speed.py``), at about
+    0.6x its time on one CPU thread. The trace is of the one input shape every frame has
+    after the resize to ``DET_INPUT``, so frames of any size work.
+
+    Args:
+        detector: the eager detector (its modules are not modified).
+        optimize: also run ``torch.jit.optimize_for_inference`` (MKL-DNN convolutions where
+            the build has them).
+    """
+
+    def __init__(self, detector: Detector, *, optimize: bool = True) -> None:
+        import warnings
+
+        net = _Net(detector.backbone, detector.head).eval()
+        example = torch.zeros(1, 3, DET_INPUT[1], DET_INPUT[0])
+        self.eager = detector
+        self.compiled = True
+        try:
+            # torch 2.13 marks TorchScript deprecated (in favour of torch.compile, which needs
+            # a C++ toolchain and minutes of compiling); it still works, and where it no longer
+            # does the eager network runs instead (same outputs, no saving)
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                traced = torch.jit.freeze(torch.jit.trace(net, example))
+                if optimize:
+                    traced = torch.jit.optimize_for_inference(traced)
+                for _ in range(2):  # the profiling runs of the TorchScript executor
+                    traced(example)
+        except (AttributeError, RuntimeError):
+            traced, self.compiled = net, False
+        self.net = traced
+
+    @torch.no_grad()
+    def raw(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Heat logits and regression of an input batch (:func:`to_input`)."""
+        return self.net(x)
+
+    @torch.no_grad()
+    def __call__(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Detections in one uint8 ``(H, W, 3)`` frame, as :meth:`Detector.__call__`."""
+        heat, reg = self.net(to_input(rgb))
         h, w = rgb.shape[:2]
         return decode(heat, reg, (w, h))[0]

@@ -43,6 +43,7 @@ from exolift.sim.boxes import payload_class
 
 __all__ = [
     "CLASSIFIER_HEADS",
+    "SPEEDUPS",
     "DETECTOR_HEADS",
     "ConfusionPerception",
     "OraclePerception",
@@ -66,6 +67,26 @@ CLASSIFIER_HEADS = ("cnn", "attention", COUNTING_HEAD)
 #: Detector heads of :class:`VisionPipeline` -> weights file: the shipped one and the one
 #: retrained on domain-randomised frames (docs/perception.md, "Detector head retrained ...").
 DETECTOR_HEADS = {"shipped": DETECTOR_WEIGHTS, "dr": "detector_head_dr.pt"}
+
+#: The per-frame savings of :class:`VisionPipeline` (issue 15 item 5), all on by default; each
+#: leaves every decision (class, time, box) as without it (``tests/test_perception_speed.py``
+#: runs both paths on recorded trial states and random poses):
+#:
+#: * ``hide_tendons``: the muscle tendons (model lines no camera sees) are not drawn in the hip
+#:   renders;
+#: * ``frustum_skip``: a frame whose RGB camera frustum contains no box's bounding sphere is
+#:   neither rendered nor detected (it holds no box pixel; the detector is taken to find
+#:   nothing there, checked on the recorded states and random poses);
+#: * ``lazy_depth``: the ToF frame is rendered only when a detection reaches the confidence
+#:   threshold (the only ones whose depth the selection uses), its noise drawn every frame
+#:   as before, so that the noise of later frames is unchanged; depths only for those;
+#: * ``compiled_detector``: the detector traced and frozen (batch norms folded,
+#:   :class:`perception.detector.CompiledDetector`).
+SPEEDUPS = ("hide_tendons", "frustum_skip", "lazy_depth", "compiled_detector")
+
+#: Margin added to the boxes' bounding spheres in the frustum test, m (rounding of the
+#: rasteriser; the spheres already enclose every geom of a box and its contents).
+FRUSTUM_MARGIN_M = 0.01
 
 
 class PerceptionError(ExoliftError):
@@ -418,10 +439,16 @@ class VisionPipeline(_Perception):
             (``robust`` only; 0 never abstains).
         temperature: softmax temperature (default: the fitted one in ``calibration.json``, 1
             where none fits the classifier file; not accepted with ``head="counting"``).
+        speedups: the per-frame savings in use (:data:`SPEEDUPS`; default all, ``()`` the
+            pipeline as before issue 15; the decisions are the same).
 
     Attributes:
         last_frame: after each processed frame, ``{"t_s", "rgb", "depth_m", "boxes", "scores",
-            "selected", "trigger", "predicted_class", "probabilities"}`` for a video overlay.
+            "selected", "trigger", "predicted_class", "probabilities", "skipped"}`` for a
+            video overlay; ``rgb`` is None on a frame skipped by ``frustum_skip``
+            (``skipped`` True), ``depth_m`` None where ``lazy_depth`` rendered no depth.
+        frames_skipped: frames not rendered by ``frustum_skip``; frames_depth: frames whose
+            ToF frame was rendered.
     """
 
     def __init__(
@@ -443,7 +470,15 @@ class VisionPipeline(_Perception):
         selection: str = "robust",
         abstain_threshold: float | None = None,
         temperature: float | None = None,
+        speedups: tuple[str, ...] | None = None,
     ) -> None:
+        speedups = SPEEDUPS if speedups is None else tuple(speedups)
+        unknown = [x for x in speedups if x not in SPEEDUPS]
+        if unknown:
+            raise PerceptionError(
+                f"speedups = {unknown[0]!r} is not a speed-up of the pipeline; use any of "
+                f"{', '.join(SPEEDUPS)} (or () for none)"
+            )
         super().__init__(
             model,
             rate_hz=rate_hz,
@@ -505,9 +540,18 @@ class VisionPipeline(_Perception):
         self.abstain_threshold = thr if self.robust else 0.0
         self.threshold = float(threshold)
         self.crop_scale = int(crop_scale)
+        self.speedups = frozenset(speedups)
+        self.frames_skipped = 0
+        self.frames_depth = 0
+        self._compiled: tuple | None = None
         self.sensors = HipSensors(
-            model, rgb_size=rgb_size, seed=None if seed is None else int(seed) + 1, tof=tof
+            model,
+            rgb_size=rgb_size,
+            seed=None if seed is None else int(seed) + 1,
+            tof=tof,
+            hide_tendons="hide_tendons" in self.speedups,
         )
+        self._frustum_setup()
         from exolift.perception.selection import box_size_limits_m
 
         self.size_limits_m = box_size_limits_m()
@@ -571,19 +615,93 @@ class VisionPipeline(_Perception):
         tr["depths"].append(float(dist[sel.index]))
         return tr
 
-    def _process(self, t_s, data, target_box):
-        rgb, depth = self.sensors.read(data)
-        boxes, scores = self.detector(rgb)
-        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-        if self.robust:
-            dist, cut = self.sensors.robust_box_depths_m(depth, boxes, self.size_limits_m)
+    # -- the per-frame savings (SPEEDUPS) ------------------------------------------------------
+    def _frustum_setup(self) -> None:
+        """The boxes' geoms (every geom of a box body's subtree) and the RGB frustum's slopes."""
+        m = self.model
+        roots = set(self.boxes.values())
+        geoms = [g for g in range(m.ngeom) if int(m.body_rootid[m.geom_bodyid[g]]) in roots]
+        self._box_geoms = np.array(geoms, dtype=np.intp)
+        self._box_radius = m.geom_rbound[self._box_geoms] + FRUSTUM_MARGIN_M
+        cam = self.sensors.rgb_cam
+        w, h = self.sensors.rgb_size
+        self._frustum = None
+        # a camera given by sensor size and focal length (not fovy) is not modelled: no skip
+        if not np.any(m.cam_sensorsize[cam]):
+            ty = math.tan(math.radians(float(m.cam_fovy[cam])) / 2.0)
+            tx = ty * w / h
+            ext = float(m.stat.extent)
+            near, far = float(m.vis.map.znear) * ext, float(m.vis.map.zfar) * ext
+            kx, ky = 1.0 / math.hypot(1.0, tx), 1.0 / math.hypot(1.0, ty)
+            self._frustum = (tx, ty, near, far, kx, ky)
+
+    def boxes_in_view(self, data: mujoco.MjData) -> bool:
+        """Does any box's bounding sphere meet the RGB camera's view frustum (conservative:
+        True whenever a box can have a pixel in the frame; True without a modelled frustum or
+        without boxes, where nothing can be skipped)?"""
+        if self._frustum is None or not self._box_geoms.size:
+            return True
+        tx, ty, near, far, kx, ky = self._frustum
+        cam = self.sensors.rgb_cam
+        pc = (data.geom_xpos[self._box_geoms] - data.cam_xpos[cam]) @ data.cam_xmat[cam].reshape(
+            3, 3
+        )
+        r = self._box_radius
+        depth = -pc[:, 2]
+        inside = (
+            (depth + r >= near)
+            & (depth - r <= far)
+            & ((np.abs(pc[:, 0]) - tx * depth) * kx <= r)
+            & ((np.abs(pc[:, 1]) - ty * depth) * ky <= r)
+        )
+        return bool(inside.any())
+
+    def _detect(self, rgb: np.ndarray):
+        """The detector's boxes and scores (the compiled one with ``compiled_detector``)."""
+        det = self.detector
+        if "compiled_detector" in self.speedups:
+            from exolift.perception.detector import CompiledDetector, Detector
+
+            if isinstance(det, Detector):
+                if self._compiled is None or self._compiled[0] is not det:
+                    self._compiled = (det, CompiledDetector(det))
+                det = self._compiled[1]
+        return det(rgb)
+
+    def sense(self, data: mujoco.MjData):
+        """One frame: ``(rgb, depth, boxes, scores, dist, cut)``; rgb None when skipped,
+        depth None when not rendered, dist NaN where no depth was computed (below the
+        confidence threshold, or rejected), cut None with ``selection="paper"``."""
+        sp = self.speedups
+        if "frustum_skip" in sp and not self.boxes_in_view(data):
+            self.frames_skipped += 1
+            rgb, boxes, scores = None, np.zeros((0, 4)), np.zeros(0)
         else:
-            dist, cut = self.sensors.box_depths_m(depth, boxes), None
+            rgb = self.sensors.render_rgb(data)
+            boxes, scores = self._detect(rgb)
+            boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        only = None
+        if "lazy_depth" in sp:
+            self.sensors.draw_tof_noise()
+            only = np.asarray(scores, dtype=np.float64).reshape(-1) >= self.threshold
+            depth = self.sensors.tof_frame(data) if only.any() else None
+        else:
+            depth = self.sensors.tof.apply(self.sensors.render_depth_true(data), self.sensors.rng)
+        if depth is not None:
+            self.frames_depth += 1
+        if self.robust:
+            dist, cut = self.sensors.robust_box_depths_m(depth, boxes, self.size_limits_m, only)
+        else:
+            dist, cut = self.sensors.box_depths_m(depth, boxes, only), None
+        return rgb, depth, boxes, scores, dist, cut
+
+    def _process(self, t_s, data, target_box):
+        rgb, depth, boxes, scores, dist, cut = self.sense(data)
         sel = select(
             boxes,
             scores,
             dist,
-            image_width=rgb.shape[1],
+            image_width=self.sensors.rgb_size[0],
             focal_px=self.sensors.rgb_focal_px,
             threshold=self.threshold,
             latch_distance_m=self.latch_distance_m,
@@ -599,6 +717,7 @@ class VisionPipeline(_Perception):
             "trigger": sel.trigger,
             "predicted_class": -1,
             "probabilities": None,
+            "skipped": rgb is None,
         }
         if not self.robust:
             return self._process_paper(t_s, data, boxes, scores, dist, sel)

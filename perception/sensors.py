@@ -106,6 +106,50 @@ class ToFModel:
         d[no_return] = 0.0
         return d.astype(np.float32)
 
+    def apply_unit_noise(
+        self, depth_m: np.ndarray, unit_noise: np.ndarray | None, work: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`apply` with the noise given as standard normals, in preallocated buffers.
+
+        Bitwise equal to ``apply(depth_m, rng)`` when ``unit_noise`` was drawn by
+        ``rng.standard_normal(depth_m.shape)`` from the same generator state (``rng.normal``
+        draws the same standard normals and scales them: ``0 + s * z``); ``unit_noise`` is
+        overwritten (scaled and clipped), ``work`` (float64, the shape of ``depth_m``) is
+        used as scratch. ``unit_noise`` may be None when ``noise_std_m`` is 0.
+
+        Returns:
+            float32 depth of the same shape, m; 0 where there is no return (a new array).
+        """
+        shape = np.shape(depth_m)
+        if work is None or work.shape != shape or work.dtype != np.float64:
+            work = np.empty(shape, dtype=np.float64)
+        d = work
+        np.copyto(d, depth_m, casting="unsafe")
+        no_return = np.less_equal(d, self.range_m)
+        np.logical_not(no_return, out=no_return)
+        if self.noise_std_m > 0:
+            if unit_noise is None or unit_noise.shape != shape:
+                raise SensorError(
+                    f"unit_noise must be standard normals of shape {shape}, got "
+                    f"{None if unit_noise is None else unit_noise.shape}; draw them with "
+                    "rng.standard_normal(depth_m.shape)"
+                )
+            z = unit_noise
+            np.multiply(z, self.noise_std_m, out=z)
+            np.clip(z, -self.noise_clip_m, self.noise_clip_m, out=z)
+            np.add(d, z, out=d)
+        if self.bits:
+            levels = 2**self.bits - 1
+            np.divide(d, self.range_m, out=d)
+            np.multiply(d, levels, out=d)
+            np.rint(d, out=d)
+            np.clip(d, 0, levels, out=d)
+            np.multiply(d, self.range_m / levels, out=d)
+        else:
+            np.clip(d, 0.0, self.range_m, out=d)
+        d[no_return] = 0.0
+        return d.astype(np.float32)
+
 
 def set_shadows(renderer: mujoco.Renderer, shadows: bool) -> None:
     """Switch shadows and floor reflections of ``renderer``'s updated scene on or off."""
@@ -137,6 +181,9 @@ class HipSensors:
         segmentation: also open a segmentation renderer at ``rgb_size`` (:meth:`segment`).
         shadows: render RGB with shadows and floor reflections (about 3x slower on the CPU;
             off by default, as the pipeline's frame budget needs).
+        hide_tendons: leave the muscle tendons out of the RGB and depth renders (a real
+            camera sees the skin, not the model's tendon lines; the vision pipeline's default,
+            issue 15). The segmentation render is unchanged.
 
     Example:
         >>> with HipSensors(model, seed=0) as sensors:  # doctest: +SKIP
@@ -154,8 +201,13 @@ class HipSensors:
         tof_camera: str = TOF_CAMERA,
         segmentation: bool = False,
         shadows: bool = False,
+        hide_tendons: bool = False,
     ) -> None:
         self.shadows = shadows
+        self.hide_tendons = bool(hide_tendons)
+        self._option = mujoco.MjvOption()
+        if self.hide_tendons:
+            self._option.flags[mujoco.mjtVisFlag.mjVIS_TENDON] = 0
         self.model = model
         self.rgb_cam = _camera_id(model, rgb_camera)
         self.tof_cam = _camera_id(model, tof_camera)
@@ -177,6 +229,10 @@ class HipSensors:
         self._depth: mujoco.Renderer | None = None
         self._seg: mujoco.Renderer | None = None
         self._hires: dict[tuple[int, int], mujoco.Renderer] = {}
+        # ToF scratch (one frame's standard normals and the float64 work buffer), reused
+        self._unit_noise = np.empty((TOF_SIZE[1], TOF_SIZE[0]), dtype=np.float64)
+        self._tof_work = np.empty((TOF_SIZE[1], TOF_SIZE[0]), dtype=np.float64)
+        self._noise_drawn = False
 
     # -- resources -------------------------------------------------------------------------
     def __enter__(self) -> HipSensors:
@@ -228,12 +284,26 @@ class HipSensors:
         y = (b[[1, 3]] - h / 2) * s + TOF_SIZE[1] / 2
         return np.array([x[0], y[0], x[1], y[1]])
 
-    def box_depths_m(self, depth_m: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """Distance of each RGB-image box: the median valid ToF depth inside it (NaN if none)."""
-        return np.array([median_depth_in_box(depth_m, self.rgb_box_to_tof(b)) for b in boxes])
+    def box_depths_m(
+        self, depth_m: np.ndarray | None, boxes: np.ndarray, only: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Distance of each RGB-image box: the median valid ToF depth inside it (NaN if none).
+
+        ``only``: ``(N,)`` booleans, the boxes whose depth is wanted (the others are NaN;
+        ``depth_m`` may then be None when none is wanted).
+        """
+        out = np.full(len(boxes), np.nan)
+        for i, b in enumerate(boxes):
+            if only is None or only[i]:
+                out[i] = median_depth_in_box(depth_m, self.rgb_box_to_tof(b))
+        return out
 
     def robust_box_depths_m(
-        self, depth_m: np.ndarray, boxes: np.ndarray, limits_m: tuple[float, float]
+        self,
+        depth_m: np.ndarray | None,
+        boxes: np.ndarray,
+        limits_m: tuple[float, float],
+        only: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Occluder-robust distance of each RGB-image box and whether it is cut by the border.
 
@@ -241,7 +311,8 @@ class HipSensors:
         image size could be (:func:`perception.selection.size_depth_range`,
         :func:`~perception.selection.robust_box_depth`): pixels of an arm or hand in front
         are nearer than that range and are left out. NaN: no size-consistent depth (the
-        detection is rejected). Returns ``(depth_m (N,), cut (N,) bool)``.
+        detection is rejected). Returns ``(depth_m (N,), cut (N,) bool)``. ``only``: as in
+        :meth:`box_depths_m` (the cut flags are computed for all boxes).
         """
         from exolift.perception.selection import cut_by_border, robust_box_depth, size_depth_range
 
@@ -250,9 +321,11 @@ class HipSensors:
         cut = np.zeros(n, dtype=bool)
         f = self.rgb_focal_px
         for i, b in enumerate(boxes):
+            cut[i] = bool(cut_by_border(b, self.rgb_size).any())
+            if only is not None and not only[i]:
+                continue
             rng_m = size_depth_range(b, self.rgb_size, f, limits_m)
             dist[i] = robust_box_depth(depth_m, self.rgb_box_to_tof(b), rng_m)[0]
-            cut[i] = bool(cut_by_border(b, self.rgb_size).any())
         return dist, cut
 
     def to_rgb_camera(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
@@ -279,15 +352,36 @@ class HipSensors:
             if size not in self._hires:
                 self._hires[size] = mujoco.Renderer(self.model, height=size[1], width=size[0])
             r = self._hires[size]
-        r.update_scene(data, camera=self.rgb_cam)
+        r.update_scene(data, camera=self.rgb_cam, scene_option=self._option)
         set_shadows(r, self.shadows)
         return r.render().copy()
 
     def render_depth_true(self, data: mujoco.MjData) -> np.ndarray:
         """Noise-free rendered depth of the ToF camera, float32 ``(180, 240)``, m."""
         r = self._need(self._depth)
-        r.update_scene(data, camera=self.tof_cam)
+        r.update_scene(data, camera=self.tof_cam, scene_option=self._option)
         return r.render().astype(np.float32)
+
+    def draw_tof_noise(self) -> None:
+        """Draw this frame's ToF noise (the draw :meth:`read` makes) without rendering depth.
+
+        The noise generator advances exactly as in :meth:`read`, whether or not the frame's
+        depth is then rendered (:meth:`tof_frame`), so that a frame whose depth is not needed
+        leaves the next frames' noise as it was.
+        """
+        if self.tof.noise_std_m > 0:
+            self.rng.standard_normal(out=self._unit_noise)
+        self._noise_drawn = True
+
+    def tof_frame(self, data: mujoco.MjData) -> np.ndarray:
+        """The ToF frame of this state with the noise of :meth:`draw_tof_noise` (called first
+        for this frame): equal to the depth of :meth:`read` for the same generator state."""
+        if not self._noise_drawn:
+            raise SensorError("call draw_tof_noise() for this frame before tof_frame()")
+        self._noise_drawn = False
+        return self.tof.apply_unit_noise(
+            self.render_depth_true(data), self._unit_noise, self._tof_work
+        )
 
     def read(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """One frame pair.
