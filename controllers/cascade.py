@@ -307,7 +307,9 @@ class ExoController:
         self.monitors.reset()
         self._active: set[str] = set()
         self._imu_mon: set[str] = set()
-        self._imu_stamp = self._sea_stamp = self._motor_stamp = None
+        # when the injected sensors last delivered a fresh sample: never yet, so a dropout in
+        # force from the first tick is stale at once (it has no sample to hold)
+        self._imu_stamp = self._sea_stamp = self._motor_stamp = -math.inf
         self._hold_until = -1.0
         self._hold_from = -1.0
         self._restart = False  # the low level resumes after a hold or a cut: bumpless restart
@@ -522,10 +524,7 @@ class ExoController:
         # the spring deflection: from the spring encoder, or (redundant) motor - link angle
         d_use = None if sea_bad is not None else defl
         if q_motor is not None and q_link is not None:
-            motor_ok = fresh_motor or (
-                self._motor_stamp is not None
-                and t - self._motor_stamp <= self.limits.stale_timeout_s
-            )
+            motor_ok = fresh_motor or t - self._motor_stamp <= self.limits.stale_timeout_s
             d_red = float(q_motor) - float(q_link)
             d_use, enc = mon.encoder_check(
                 None if sea_bad is not None else defl,
