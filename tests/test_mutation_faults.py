@@ -417,3 +417,74 @@ def test_a_value_outside_its_kinds_meaning_is_refused_at_the_door(kind, target, 
     msg = str(e.value)
     assert "\n" not in msg and "faults[0]" in msg and f"value = {value!r}" in msg
     assert kind in msg and "give" in msg
+
+
+# --- the value ranges (VALUE_RANGES, added after the first mutation run) ----------------------
+
+
+def test_value_ranges_are_the_documented_bounds_and_fixes():
+    assert VALUE_RANGES == {
+        "derate": (
+            0.0,
+            1.0,
+            "the fraction of the commanded torque the motor still delivers, 0 to 1",
+        ),
+        "noise": (0.0, math.inf, "the noise's standard deviation, >= 0"),
+        "overrun": (0.0, math.inf, "the overrun in s, >= 0 (0: the default 20 ms)"),
+    }
+
+
+@pytest.mark.parametrize(
+    "target, kind, value, fix",
+    [
+        (
+            "motor",
+            "derate",
+            1.5,
+            "the fraction of the commanded torque the motor still delivers, 0 to 1",
+        ),
+        (
+            "motor",
+            "derate",
+            -0.5,
+            "the fraction of the commanded torque the motor still delivers, 0 to 1",
+        ),
+        ("sea_encoder", "noise", -0.05, "the noise's standard deviation, >= 0"),
+        ("tof", "noise", -1, "the noise's standard deviation, >= 0"),
+        ("control_loop", "overrun", -1, "the overrun in s, >= 0 (0: the default 20 ms)"),
+    ],
+)
+def test_an_out_of_range_value_is_refused_whole_message(target, kind, value, fix):
+    table = {"target": target, "kind": kind, "start_s": 1.0, "duration_s": 1.0, "value": value}
+    assert refused([ok(), table], source="run.toml") == (
+        f"run.toml: faults[1]: value = {value!r} is out of range for {kind!r}: give {fix}"
+    )
+
+
+def test_value_ranges_are_closed_and_only_for_their_kinds():
+    def parsed(target, kind, value):
+        t = {"target": target, "kind": kind, "start_s": 0.0, "duration_s": 1.0, "value": value}
+        return parse_faults([t])[0].value
+
+    # both ends belong to the range; just outside either end does not
+    assert parsed("motor", "derate", 0.0) == 0.0 and parsed("motor", "derate", 1.0) == 1.0
+    assert parsed("motor", "derate", 0.5) == 0.5
+    for v in (math.nextafter(1.0, 2.0), math.nextafter(0.0, -1.0)):
+        msg = refused(
+            [{"target": "motor", "kind": "derate", "start_s": 0, "duration_s": 1, "value": v}]
+        )
+        assert msg.startswith(f"config: faults[0]: value = {v!r} is out of range for 'derate'")
+    # no upper end for a standard deviation or an overrun; nothing below 0
+    assert parsed("sea_encoder", "noise", 0.0) == 0.0
+    assert parsed("sea_encoder", "noise", 1e300) == 1e300
+    assert parsed("control_loop", "overrun", 0.0) == 0.0
+    assert parsed("control_loop", "overrun", 1e300) == 1e300
+    for target, kind in (("imu_gyro", "noise"), ("control_loop", "overrun")):
+        v = math.nextafter(0.0, -1.0)
+        msg = refused([{"target": target, "kind": kind, "start_s": 0, "duration_s": 1, "value": v}])
+        assert msg.startswith(f"config: faults[0]: value = {v!r} is out of range for {kind!r}")
+    # a kind without a range takes any finite number, a derate without a value is 0
+    assert parsed("sea_encoder", "offset", -1e300) == -1e300
+    assert parsed("motor", "disconnect", -3.0) == -3.0
+    (s,) = parse_faults([{"target": "motor", "kind": "derate", "start_s": 0, "duration_s": 1}])
+    assert s.value == 0.0

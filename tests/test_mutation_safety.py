@@ -377,3 +377,55 @@ def test_an_encoder_latched_out_stays_out_while_the_other_is_unusable():
     # a motor reading that is simply missing (not finite) does not clear a motor latch either
     assert m.encoder_check(0.04, None, enc_ok=True, red_ok=True) == (0.04, set())
     assert m.distrust == "motor"
+
+
+def _latched(which: str) -> Monitors:
+    """Monitors with the spring (``"spring"``) or motor (``"motor"``) encoder latched out by a
+    two-tick freeze while the other moves (as in the test above)."""
+    m = _monitors()
+    if which == "spring":
+        for d_red in (0.02, 0.025):
+            m.encoder_check(0.0, d_red, enc_ok=True, red_ok=True)
+        m.encoder_check(0.0, 0.035, enc_ok=True, red_ok=True)
+    else:
+        for d_enc in (0.02, 0.021):
+            m.encoder_check(d_enc, 0.02, enc_ok=True, red_ok=True)
+        m.encoder_check(0.0335, 0.02, enc_ok=True, red_ok=True)
+    assert m.distrust == which
+    return m
+
+
+def test_a_latched_spring_encoder_is_not_swapped_for_a_stale_motor_reading():
+    """Spring encoder latched out and the motor - link reading present but stale: no trusted
+    deflection, no ``motor_encoder_stale`` (the motor encoder is not blamed instead), the
+    spring latch kept; with both readings usable again the motor - link reading is used."""
+    m = _latched("spring")
+    assert m.encoder_check(0.0, 0.04, enc_ok=True, red_ok=False) == (None, set())
+    assert m.distrust == "spring"
+    assert m.encoder_check(0.0, None, enc_ok=False, red_ok=False) == (None, set())
+    assert m.distrust == "spring"
+    d, out = m.encoder_check(0.0, 0.045, enc_ok=True, red_ok=True)
+    assert (d, m.distrust) == (0.045, "spring") and out == {"encoder_consistency"}
+
+
+def test_a_latched_motor_encoder_is_not_swapped_for_an_invalid_spring_reading():
+    m = _latched("motor")
+    for d_enc in (None, 0.07):  # missing or present but invalid: the spring encoder unusable
+        assert m.encoder_check(d_enc, 0.02, enc_ok=False, red_ok=True) == (None, set())
+        assert m.distrust == "motor"
+    # the spring encoder usable again and the motor - link reading stale: the spring encoder
+    assert m.encoder_check(0.04, 0.02, enc_ok=True, red_ok=False) == (0.04, {"motor_encoder_stale"})
+    assert m.distrust == "motor"
+    d, out = m.encoder_check(0.041, 0.02, enc_ok=True, red_ok=True)
+    assert (d, m.distrust) == (0.041, "motor") and "encoder_consistency" in out
+
+
+def test_without_a_latch_the_usable_encoder_is_trusted_and_an_invalid_spring_one_is_blamed():
+    m = _monitors()
+    assert m.encoder_check(0.07, 0.03, enc_ok=False, red_ok=True) == (0.03, set())
+    assert m.distrust == "spring"
+    m = _monitors()  # a missing motor reading blames nobody: the spring encoder is kept
+    assert m.encoder_check(0.02, None, enc_ok=True, red_ok=True) == (0.02, set())
+    assert m.distrust is None
+    d, out = m.encoder_check(0.021, 0.05, enc_ok=True, red_ok=True)
+    assert (d, out, m.distrust) == (0.021, {"encoder_consistency"}, "motor")

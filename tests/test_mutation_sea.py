@@ -733,3 +733,22 @@ def test_a_motor_rating_must_be_a_finite_positive_number(name, bad):
         dataclasses.replace(MotorParams(), **{name: bad})
     msg = str(e.value)
     assert "\n" not in msg and f"MotorParams.{name}={bad!r}" in msg and "> 0" in msg
+
+
+RATINGS = ("kt_nm_a", "gear_ratio", "max_current_a", "max_rotor_speed_rad_s", "rated_power_w")
+
+
+@pytest.mark.parametrize("name", RATINGS)
+@pytest.mark.parametrize("bad", [0, -0.0, -2.5, float("nan"), float("-inf"), False, None, "3"])
+def test_a_bad_motor_rating_is_refused_with_the_whole_message(name, bad):
+    assert _message(**{name: bad}) == (
+        f"MotorParams.{name}={bad!r} must be a finite number > 0 (a motor's rating; "
+        "sim/exo.py has the class values)"
+    )
+
+
+@pytest.mark.parametrize("name", RATINGS)
+def test_any_finite_positive_rating_is_kept_int_float_or_numpy(name):
+    # no lower bound but 0 (a rating below 1 is a rating) and ints and numpy floats are numbers
+    for v in (5e-324, 0.5, 1, 3, np.float64(2.5), 1e300):
+        assert getattr(MotorParams(**{name: v}), name) == v
