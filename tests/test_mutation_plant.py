@@ -235,6 +235,7 @@ def test_the_rotor_inertia_is_mujocos_mass_matrix_entry_for_any_inertia_frame():
     m.body_inertia[body] = (2e-5, 3e-5, 5e-5)
     q = np.array([0.9, 0.2, -0.3, 0.25])
     m.body_iquat[body] = q / np.linalg.norm(q)
+    m.jnt_pos[jid] = (0.004, 0.003, -0.006)  # the joint off the body's origin too
     m.body_ipos[body] = np.asarray(m.jnt_pos[jid]) + (0.01, -0.02, 0.015)
     m.body_mass[body] = 0.3
     m.body_sameframe[body] = 0  # (compiled as coinciding frames: MuJoCo would skip ipos/iquat)
@@ -245,6 +246,12 @@ def test_the_rotor_inertia_is_mujocos_mass_matrix_entry_for_any_inertia_frame():
     p = SeaPlant.from_model(m, 0.001, prefix="")
     assert p.J == pytest.approx(full[dof, dof], rel=1e-12)
     assert p.J - J > 0.3 * 0.01**2  # (the offset counts)
+
+
+def test_any_positive_spring_stiffness_is_a_spring_the_plant_takes():
+    m = sea_bench()
+    m.tendon_stiffness[m.tendon("sea").id] = 0.5  # soft, but a spring: not taken over yet
+    assert SeaPlant.from_model(m, 0.001, prefix="").K == 0.5
 
 
 def test_from_model_reads_damping_gear_and_range_and_binds_the_hips_and_rotor():
@@ -298,6 +305,8 @@ def test_from_model_defaults_to_the_exo_prefix_and_take_over_zeroes_only_the_spr
     parent.attach(
         exo_spec(Subject(1.76, 72.0, id="mean")), prefix="exo/", frame=parent.worldbody.add_frame()
     )
+    other = parent.add_tendon(name="other", stiffness=[40.0], damping=[0.3])
+    other.wrap_joint("exo/hip_l", 1.0)  # another spring in the model: take_over leaves it
     m = parent.compile()
     p = SeaPlant.from_model(m, 0.001)
     assert p.K == K and p.b == B and p.imax == MAX_CURRENT_A
@@ -306,6 +315,8 @@ def test_from_model_defaults_to_the_exo_prefix_and_take_over_zeroes_only_the_spr
     arm = float(m.dof_armature[m.joint("exo/motor").dofadr[0]])
     p.take_over()
     assert (m.tendon_stiffness[ten], m.tendon_damping[ten]) == (0.0, 0.0)
+    o = m.tendon("other").id
+    assert (m.tendon_stiffness[o], m.tendon_damping[o]) == (40.0, 0.3)
     assert float(m.dof_armature[m.joint("exo/motor").dofadr[0]]) == arm  # (the dof stays)
     assert msg_of(InvalidInputError, SeaPlant.from_model, m, 0.001) == (
         "tendon exo/sea has stiffness 0: the model's SEA was taken over already; build the "
