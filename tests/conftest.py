@@ -22,6 +22,17 @@ SUBJECTS = [
 ]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _session_cache_dir(tmp_path_factory):
+    """exolift's on-disk cache (exolift.cache) in a folder of this test session, unless the
+    caller chose one: the tests never read or write the user's ~/.cache, and the trials of
+    the campaign tests' spawned workers (which inherit the environment) share one session's
+    calibrations."""
+    if "EXOLIFT_CACHE_DIR" not in os.environ:
+        os.environ["EXOLIFT_CACHE_DIR"] = str(tmp_path_factory.mktemp("exolift-cache"))
+    yield
+
+
 @pytest.fixture(scope="session")
 def mean_subject() -> Subject:
     return Subject(height_m=1.76, mass_kg=72.0, id="mean")

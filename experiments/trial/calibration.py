@@ -10,6 +10,7 @@ kinematic calibration, issue 12).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -76,15 +77,46 @@ def delivered_peak_nm(
     return float(np.max(trial.recorder.logs()["exo_hip_torque_nm"]))
 
 
+#: The :mod:`exolift.cache` kind of the calibration peaks.
+CACHE_KIND = "calibration_peaks"
+#: The calibration lifts' payloads (kg).
+CALIBRATION_PAYLOADS_KG = (5.0, 15.0)
+
+
+def cache_inputs(subject: Subject, law: LawParams, seed: int) -> dict:
+    """Everything :func:`calibration_peaks` depends on besides exolift's code and assets (which
+    the cache key covers too): the subject, the law's parameters, the motion seed, the probe
+    gain, the payloads and the calibration motion."""
+    return {
+        "subject": dataclasses.asdict(subject),
+        "law": law.as_dict(),
+        "seed": int(seed),
+        "probe_k_pyl": PROBE_K_PYL,
+        "payloads_kg": list(CALIBRATION_PAYLOADS_KG),
+        "motion": dataclasses.asdict(CALIBRATION_MOTION),
+    }
+
+
 @functools.lru_cache(maxsize=64)
 def calibration_peaks(subject: Subject, law: LawParams, *, seed: int) -> tuple[float, float]:
     """Delivered peak hip torque per unit ``k_pyl`` of the subject's calibration lifts at 5
-    and 15 kg, measured at :data:`PROBE_K_PYL` (:func:`delivered_peak_nm`; memoised: it is
-    deterministic, and every trial of a subject in a worker reuses it)."""
+    and 15 kg, measured at :data:`PROBE_K_PYL` (:func:`delivered_peak_nm`). Memoised: it is
+    deterministic, so every trial of a subject in a process reuses it, and across processes
+    (campaign workers, one ``exolift trial`` after another) through :mod:`exolift.cache`,
+    keyed by :func:`cache_inputs` and exolift's code: bitwise the value computed."""
+    from exolift import cache
+
+    inputs = cache_inputs(subject, law, seed)
+    hit = cache.lookup(CACHE_KIND, inputs)
+    if hit is not None and len(hit) == len(CALIBRATION_PAYLOADS_KG):
+        return tuple(hit)
     k = PROBE_K_PYL
-    return tuple(
-        delivered_peak_nm(subject, law, payload, seed=seed, k_pyl=k) / k for payload in (5.0, 15.0)
+    peaks = tuple(
+        delivered_peak_nm(subject, law, payload, seed=seed, k_pyl=k) / k
+        for payload in CALIBRATION_PAYLOADS_KG
     )
+    cache.store(CACHE_KIND, inputs, peaks)
+    return peaks
 
 
 def calibrate_subject(
