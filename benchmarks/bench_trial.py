@@ -173,6 +173,12 @@ def multirate_rate(*, pairs: int = 3, duration_s: float = 8.0, chunk_s: float = 
 
 
 def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3) -> dict:
+    import os
+    import tempfile
+
+    from exolift.cache import CACHE_ENV
+    from exolift.experiments.trial import scenario
+    from exolift.experiments.trial.calibration import calibration_peaks
     from exolift.experiments.trial.drives import ControllerDrive, make_drive
     from exolift.experiments.trial.engine import Trial
     from exolift.experiments.trial.options import TrialOptions
@@ -188,11 +194,31 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3)
         motion=MotionParams(cycles=cycles, duration_s=duration_s),
     )
     opts = TrialOptions()
-    t0 = time.perf_counter()
-    ctl, calib = make_drive(spec, opts)
-    trial = Trial(spec, ControllerDrive(ctl))
-    trial.start()
-    setup_s = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="exolift-bench-cache-") as folder:
+        # the set-up cold (the calibration lifts run: a subject's first trial) whatever the
+        # user's cache holds, then warm (read back from the on-disk cache, exolift.cache)
+        old = os.environ.get(CACHE_ENV)
+        os.environ[CACHE_ENV] = folder
+        try:
+            calibration_peaks.cache_clear()
+            t0 = time.perf_counter()
+            ctl, calib = make_drive(spec, opts)
+            trial = Trial(spec, ControllerDrive(ctl))
+            trial.start()
+            setup_s = time.perf_counter() - t0
+            # as in a new process: the compiled scene and reference motion not memoised either
+            calibration_peaks.cache_clear()
+            scenario._MODELS.clear()
+            scenario._REFERENCES.clear()
+            tw = time.perf_counter()
+            ctl_w, _ = make_drive(spec, opts)
+            Trial(spec, ControllerDrive(ctl_w)).start()
+            setup_warm_s = time.perf_counter() - tw
+        finally:
+            if old is None:
+                os.environ.pop(CACHE_ENV, None)
+            else:
+                os.environ[CACHE_ENV] = old
     snapshot = None
     t1 = time.perf_counter()
     while not trial.done:
@@ -239,7 +265,9 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3)
         "closed_loop_over_raw_with_muscles": closed / raw_muscles,
         "realtime_factor_physics": steps * spec.physics_dt_s / loop_s,
         "realtime_factor_total": steps * spec.physics_dt_s / (setup_s + loop_s + post_s),
+        "realtime_factor_total_warm": steps * spec.physics_dt_s / (setup_warm_s + loop_s + post_s),
         "setup_s": setup_s,
+        "setup_warm_s": setup_warm_s,
         "loop_s": loop_s,
         "analysis_s": post_s,
         "frames": int(len(result.log["time_s"])),
