@@ -393,6 +393,14 @@ def test_subject_mvc_is_one_draw_per_subject_and_muscle() -> None:
     assert 0.005 < many.std(ddof=1) / many.mean() < 0.06
     with pytest.raises(ValueError, match="subject_seed"):
         subject_mvc(-1, _NAMES)
+    # memoised per subject: a caller that writes into its copy changes nobody else's
+    m1[:] = 0.0
+    assert np.all(subject_mvc(123, _NAMES) > 0)
+    sos = bandpass_sos()
+    sos[:] = 0.0
+    np.testing.assert_array_equal(
+        bandpass_sos(), signal.butter(4, (20.0, 450.0), "bandpass", fs=EMG_RATE_HZ, output="sos")
+    )
 
 
 def test_trials_of_one_subject_share_the_mvc_whatever_their_trial_seed() -> None:

@@ -39,3 +39,40 @@ def test_muscle_curves_match_mujoco(model):
             assert b[i] == pytest.approx(bi, rel=1e-12, abs=1e-9)
     # the curves are not trivially zero: full activation at optimal length gives -F0
     assert np.min(g) < -100.0 and np.min(b) < -100.0
+
+
+def test_muscle_gains_over_frames_are_mujocos_own_actuator_forces(model):
+    """The batched ``muscle_gains`` (kinematics per frame, the curves for all frames at once)
+    against MuJoCo's forward actuation frame by frame: with every activation 0 the muscles'
+    generalised force is the passive moment, and raising muscle ``i``'s activation to 1 adds
+    its moment per unit activation (``qfrc_actuator``, independent of muscles.py)."""
+    from exolift.experiments.biomechanics.muscles import SO_JOINTS, muscle_gains
+    from exolift.sim.human import muscle_names
+
+    names = muscle_names()
+    acts = [model.actuator(n).id for n in names]
+    dofs = [model.joint(j).dofadr[0] for j in SO_JOINTS]
+    rng = np.random.default_rng(3)
+    n = 3
+    qpos = np.repeat(model.qpos0[None], n, axis=0)
+    hinge = [model.jnt_qposadr[j] for j in range(model.njnt) if model.jnt_type[j] == 3]
+    qpos[:, hinge] += rng.uniform(-0.3, 0.3, (n, len(hinge)))
+    qvel = rng.normal(0.0, 0.5, (n, model.nv))
+    gains, passive = muscle_gains(model, qpos, qvel, prefix="")
+    assert gains.shape == (n, len(SO_JOINTS), len(names)) and passive.shape == (n, len(dofs))
+    data = mujoco.MjData(model)
+    for k in range(n):
+        data.qpos[:], data.qvel[:] = qpos[k], qvel[k]
+        data.ctrl[:] = 0.0
+        data.act[:] = 0.0
+        mujoco.mj_forward(model, data)
+        base = data.qfrc_actuator[dofs].copy()
+        np.testing.assert_allclose(passive[k], base, rtol=1e-10, atol=1e-9)
+        for i, a in enumerate(acts):
+            data.act[:] = 0.0
+            data.act[model.actuator_actadr[a]] = 1.0
+            mujoco.mj_forward(model, data)
+            np.testing.assert_allclose(
+                gains[k, :, i], data.qfrc_actuator[dofs] - base, rtol=1e-9, atol=1e-7
+            )
+    assert np.abs(gains).max() > 10.0  # (not trivially zero: Nm per unit activation)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import math
 import zlib
 from collections.abc import Mapping, Sequence
@@ -149,6 +150,12 @@ def bandpass_sos(*, processing: EmgProcessing = DEFAULT_PROCESSING) -> np.ndarra
         The ``(n_sections, 6)`` SOS array; its response (:func:`scipy.signal.sosfreqz`) is -3 dB
         at the corners. :func:`bandpass` applies it forwards and backwards (squared response).
     """
+    return _butter_sos(processing).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _butter_sos(processing: EmgProcessing) -> np.ndarray:
+    """The design itself, once per settings (a trial designs it ~100 times otherwise)."""
     return signal.butter(
         processing.order, processing.band_hz, btype="bandpass", fs=processing.rate_hz, output="sos"
     )
@@ -541,7 +548,14 @@ def subject_mvc(
     subject_seed: int, names: Sequence[str], *, processing: EmgProcessing = DEFAULT_PROCESSING
 ) -> np.ndarray:
     """One simulated MVC per muscle of a subject (:func:`simulated_mvc` on the subject's MVC
-    stream of :func:`subject_streams`): the same in all that subject's trials."""
+    stream of :func:`subject_streams`): the same in all that subject's trials, so computed
+    once per subject in a process (memoised: a campaign worker's later trials of the subject
+    reuse it)."""
+    return _subject_mvc(_seed(subject_seed, "subject_seed"), tuple(names), processing).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _subject_mvc(subject_seed: int, names: tuple[str, ...], processing: EmgProcessing):
     return np.array(
         [
             simulated_mvc(rng=subject_streams(subject_seed, n)[0], processing=processing)

@@ -96,8 +96,11 @@ def muscle_gains(
     lr = model.actuator_lengthrange[acts]
     acc0 = model.actuator_acc0[acts]
     n = qpos.shape[0]
-    gains = np.zeros((n, len(dofs), len(acts)))
-    passive = np.zeros((n, len(dofs)))
+    # the posture-dependent part frame by frame (MuJoCo's kinematics and tendons), then the
+    # muscle curves for all frames at once (the same element-wise operations as per frame)
+    jd = np.zeros((n, len(dofs), len(acts)))  # dL/dq on the joints, (frames, joints, muscles)
+    length = np.zeros((n, len(acts)))
+    vel = np.zeros((n, len(acts)))
     for k in range(n):
         data.qpos[:] = qpos[k]
         data.qvel[:] = qvel[k]
@@ -105,14 +108,16 @@ def muscle_gains(
         mujoco.mj_comPos(model, data)
         mujoco.mj_tendon(model, data)
         jac = tendon_jacobian(model, data)[tendons]  # dL/dq (muscles, nv)
-        length = data.ten_length[tendons]
-        vel = jac @ qvel[k]
-        g = muscle_gain(length, vel, lr, acc0, prm)
-        b = muscle_bias(length, lr, acc0, bprm)
-        # generalised force of muscle i at activation a: jac[i] * (g_i a + b_i)
-        jd = jac[:, dofs].T  # (joints, muscles)
-        gains[k] = jd * g[None, :]
-        passive[k] = jd @ b
+        length[k] = data.ten_length[tendons]
+        vel[k] = jac @ qvel[k]
+        jd[k] = jac[:, dofs].T
+    g = muscle_gain(length, vel, lr, acc0, prm)
+    b = muscle_bias(length, lr, acc0, bprm)
+    # generalised force of muscle i at activation a: jac[i] * (g_i a + b_i)
+    gains = jd * g[:, None, :]
+    passive = np.zeros((n, len(dofs)))
+    for k in range(n):
+        passive[k] = jd[k] @ b[k]
     return gains, passive
 
 
@@ -124,7 +129,9 @@ def _unpack(lengthrange, acc0, prm):
 
 
 def _fl(x, lmin, lmax):
-    """MuJoCo's piecewise-quadratic active force-length curve (normalised length ``x``)."""
+    """MuJoCo's piecewise-quadratic active force-length curve (normalised length ``x``; the
+    per-muscle ``lmin``, ``lmax`` broadcast against it, e.g. ``x`` (frames, muscles))."""
+    lmin, lmax = np.broadcast_to(lmin, x.shape), np.broadcast_to(lmax, x.shape)
     a = 0.5 * (lmin + 1.0)
     b = 0.5 * (1.0 + lmax)
     out = np.zeros_like(x)
@@ -140,7 +147,8 @@ def _fl(x, lmin, lmax):
 
 
 def muscle_gain(length, velocity, lengthrange, acc0, prm) -> np.ndarray:
-    """MuJoCo's muscle gain ``-F0 FL(L) FV(V)`` for arrays of muscles (``mju_muscleGain``)."""
+    """MuJoCo's muscle gain ``-F0 FL(L) FV(V)`` for arrays of muscles (``mju_muscleGain``):
+    ``length``, ``velocity`` (muscles,) or (frames, muscles), the parameters per muscle."""
     rng0, l0, f0, lmin, lmax, vmax, _, fvmax = _unpack(lengthrange, acc0, prm)
     x = rng0 + (length - lengthrange[:, 0]) / l0
     v = velocity / (l0 * vmax)
