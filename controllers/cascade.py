@@ -324,7 +324,7 @@ class ExoController:
         self._plant_i = 0.0  # the winding's current (A; ideal hip torque with the sea ablation)
         self._passive_nm = 0.0  # friction and cogging on the rotor (Nm)
         self._i_drive = 0.0  # the current the driver is commanded (A), and since when
-        self._t_drive = 0.0
+        self._t_drive = None  # when the driver last stepped (None: not since the reset)
 
     @property
     def faults(self) -> list[dict]:
@@ -656,7 +656,7 @@ class ExoController:
         sea = self.sea
         motor = sea.motor
         w = _finite(vel)
-        dt = max(0.0, t - self._t_drive)
+        dt = 0.0 if self._t_drive is None else max(0.0, t - self._t_drive)
         self._t_drive = t
         step = self._ss1_rate_a * dt
         i = self._i_drive

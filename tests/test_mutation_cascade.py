@@ -952,10 +952,11 @@ def test_a_non_finite_current_clears_the_motors_passive_torque_too():
 
 
 # ------------------------------------------------------------------------------ MuJoCo
-def _tiny(prefix: str = "exo/", encoders: bool = True):
+def _tiny(prefix: str = "exo/", encoders: bool = True, imu_first: bool = False):
     """A 3-body model with the cascade's sensors and actuators (no physics is run: the tests
     write ``sensordata`` themselves). The rotor's dof is 1, the motor's actuator id 2 and the
-    IMU's sensors last, so that an address mixed up shows."""
+    IMU's sensors last (``imu_first``: first, the accelerometer's followed by the others), so
+    that an address mixed up shows."""
     import mujoco
 
     p = prefix
@@ -965,6 +966,7 @@ def _tiny(prefix: str = "exo/", encoders: bool = True):
         if encoders
         else ""
     )
+    imu = f'<gyro name="{p}imu_gyro" site="imu"/><accelerometer name="{p}imu_accel" site="imu"/>'
     xml = f"""<mujoco><worldbody>
       <body name="thigh_l"><joint name="hl" axis="0 1 0"/><geom size="0.05" mass="1"/></body>
       <body name="rotor" pos="0.5 0 0"><joint name="{p}motor" axis="0 1 0"/>
@@ -974,9 +976,8 @@ def _tiny(prefix: str = "exo/", encoders: bool = True):
     </worldbody>
     <actuator><motor name="{p}ideal_hip_l" joint="hl"/><motor name="{p}ideal_hip_r" joint="hr"/>
       <motor name="{p}motor" joint="{p}motor"/></actuator>
-    <sensor><jointvel name="{p}motor_velocity" joint="{p}motor"/>
-      <jointpos name="{p}sea_deflection" joint="hr"/>{enc}
-      <gyro name="{p}imu_gyro" site="imu"/><accelerometer name="{p}imu_accel" site="imu"/>
+    <sensor>{imu if imu_first else ""}<jointvel name="{p}motor_velocity" joint="{p}motor"/>
+      <jointpos name="{p}sea_deflection" joint="hr"/>{enc}{"" if imu_first else imu}
     </sensor></mujoco>"""
     m = mujoco.MjModel.from_xml_string(xml)
     return m, mujoco.MjData(m)
@@ -1584,3 +1585,126 @@ def test_an_imu_that_never_delivers_is_stale():
     for k in range(60):
         c.step(k * 0.001, _sensors(0.0, defl=0.01))
     assert "stale:imu" in _causes(c)
+
+
+# ------------------------------------------------------------------------------ third pass
+def test_step_mujoco_refuses_a_sub_stepped_sea_loop_naming_step_substeps():
+    m, d = _tiny()
+    c = _ctl(physics_dt=0.002, rates=Rates.multirate(0.002))  # 2 SEA ticks per physics step
+    assert c._substeps == 2
+    with pytest.raises(ExoliftError) as e:
+        c.step_mujoco(m, d)
+    assert _message(e) == (
+        "sea_substeps=2: the SEA loop is sub-stepped; call step_substeps(model, data, plant) "
+        "(controllers/plant.py), not step_mujoco"
+    )
+    assert c._tick == 0 and c.log_arrays()["time_s"].shape == (0,)  # nothing ran
+
+
+def _two_prefixes():
+    """The cascade's sensors and actuators twice, ``exo/``-prefixed and bare (a model where
+    guessing the prefix picks ``exo/``); no encoders. No physics is run."""
+    import mujoco
+
+    bodies, acts, sens = [], [], []
+    for n, p in enumerate(("exo/", "")):
+        x = 3.0 * n
+        bodies.append(
+            f'<body name="{p}thigh_l" pos="{x} 0 0"><joint name="{p}hl" axis="0 1 0"/>'
+            f'<geom size="0.05" mass="1"/></body>'
+            f'<body name="{p}rotor" pos="{x + 1} 0 0"><joint name="{p}motor" axis="0 1 0"/>'
+            f'<geom size="0.05" mass="1"/><site name="{p}imu"/></body>'
+            f'<body name="{p}thigh_r" pos="{x + 2} 0 0"><joint name="{p}hr" axis="0 1 0"/>'
+            f'<geom size="0.05" mass="1"/></body>'
+        )
+        acts.append(
+            f'<motor name="{p}ideal_hip_l" joint="{p}hl"/><motor name="{p}ideal_hip_r" '
+            f'joint="{p}hr"/><motor name="{p}motor" joint="{p}motor"/>'
+        )
+        sens.append(
+            f'<jointvel name="{p}motor_velocity" joint="{p}motor"/>'
+            f'<jointpos name="{p}sea_deflection" joint="{p}hr"/>'
+            f'<gyro name="{p}imu_gyro" site="{p}imu"/>'
+            f'<accelerometer name="{p}imu_accel" site="{p}imu"/>'
+        )
+    xml = (
+        f"<mujoco><worldbody>{''.join(bodies)}</worldbody><actuator>{''.join(acts)}"
+        f"</actuator><sensor>{''.join(sens)}</sensor></mujoco>"
+    )
+    m = mujoco.MjModel.from_xml_string(xml)
+    return m, mujoco.MjData(m)
+
+
+def test_step_mujoco_keeps_a_prefix_bound_explicitly():
+    m, d = _two_prefixes()
+    c = _ctl()
+    c.bind(m, prefix="")  # the bare sensors, though the guess would be exo/
+    for k in range(3):
+        _write(m, d, "exo/", _sensors(0.2, defl=0.0))
+        _write(m, d, "", _sensors(0.6, defl=0.01))
+        d.time = k * 0.001
+        c.step_mujoco(m, d)
+    assert c.theta == pytest.approx(0.6) and c.tau_spring == pytest.approx(3.0)
+    bare, exo = m.actuator("motor").id, m.actuator("exo/motor").id
+    assert d.ctrl[bare] == c._plant_i != 0.0 and d.ctrl[exo] == 0.0
+    assert c._bound[3] == m.sensor_adr[m.sensor("sea_deflection").id]
+
+
+@pytest.mark.parametrize("imu_first", [False, True])
+@pytest.mark.parametrize("target", ["imu_gyro", "imu_accel"])
+def test_step_mujoco_hands_the_injector_three_imu_axes(target, imu_first):
+    # a noise fault draws one normal per axis of the reading: an axis too many (read from the
+    # next sensor's address) would shift the draws of every later sample
+    m, d = _tiny(encoders=False, imu_first=imu_first)
+    a = _inject((target, "noise", 0.0, 1.0, 0.05))
+    b = _inject((target, "noise", 0.0, 1.0, 0.05))
+    for k in range(25):
+        s = _sensors(0.3, thd=0.1, defl=0.001 * k, vel=0.01 * k)
+        _write(m, d, "exo/", s)
+        d.time = k * 0.001
+        assert a.step_mujoco(m, d) == b.step(d.time, s)
+    for key, v in a.log_arrays().items():
+        np.testing.assert_array_equal(v, b.log_arrays()[key], err_msg=key)
+    assert a.injector.rng.bit_generator.state == b.injector.rng.bit_generator.state
+    assert a.theta != pytest.approx(0.3, abs=1e-9)  # the noise acted
+
+
+def test_an_imu_dropout_from_the_first_tick_with_fresh_stamps_runs():
+    # no sample to hold yet: the live reading passes, with the (fresh) stamp given; a sample
+    # that is not fresh is not judged by the IMU monitors, and nothing is detected
+    c = _inject(("imu_gyro", "dropout", 0.0, 1.0))
+    for k in range(3):
+        c.step(k * 0.001, _full(theta=0.2) | {"imu_stamp_s": k * 0.001})
+    assert c.theta == pytest.approx(0.2) and c._imu_bad is None and c._imu_mon == set()
+    assert c.fault_log.detections() == [] and c.scale == 1.0
+    assert [f["cause"] for f in c.faults] == ["torque_rate_limit"]  # (the law's 5 Nm step)
+
+
+def test_the_log_is_floats_whatever_real_number_type_a_user_law_returns():
+    from fractions import Fraction
+
+    class RationalLaw(_Law):
+        def assistance_torque_nm(self, theta_rad, dtheta_rad_s, ddtheta_rad_s2):
+            return Fraction(3, 2)
+
+    c = _ctl(law=RationalLaw())
+    _run(c, 2)
+    log = c.log_arrays()
+    assert all(v.dtype == np.float64 for v in log.values())
+    assert log["tau_cmd_nm"].tolist() == [1.5, 1.5] and log["tau_adj_nm"].tolist() == [1.5, 1.5]
+
+
+def test_a_cut_at_the_first_tick_after_a_reset_does_not_depend_on_the_clock():
+    # the class-value motor (friction, cogging) at 0.5 rad/s, over-torque from the first tick
+    # on: the Safe Stop's first tick has no earlier command to count time from, so a run that
+    # starts at 0.5 s must see what one that starts at 0 s sees (a bug found by mutation
+    # testing: reset started the driver clock at t = 0, not "never")
+    runs = []
+    for t0 in (0.0, 0.5):
+        c = ExoController(physics_dt=0.001, imu_config=IDEAL_IMU, seed=3)
+        runs.append([])
+        for k in range(4):
+            out = c.step(t0 + k * 0.001, _full(theta=0.2, defl=0.12, vel=0.5))
+            runs[-1].append((out, c._plant_i, c._passive_nm))
+        assert c._cut
+    np.testing.assert_allclose(np.array(runs[1]), np.array(runs[0]), rtol=1e-9, atol=1e-12)
