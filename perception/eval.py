@@ -293,6 +293,8 @@ def evaluate(cfg: EvalConfig, weights: Path | None = None, progress=None) -> dic
         out["temperatures"][h] = {"temperature": t, "calibrated": calibrated}
     if counter is not None:
         out["counting_sigma_kg"] = counter.sigma_kg
+        if getattr(counter, "sigma_rel", 0.0):  # the second weights' relative term
+            out["counting_sigma_rel"] = counter.sigma_rel
     torch.manual_seed(int(cfg.seed))
     for k, name in enumerate(GROUPS):
         pool = pools[name]
@@ -371,19 +373,26 @@ def markdown_table(res: dict) -> str:
                 f"{_f(m['generated_layouts'].get('accuracy'))} | {_f(m['ece_uncalibrated'])} | "
                 f"{_f(m['ece'])} | {_f(m['abstain_rate'])} | {_f(m['accuracy_not_abstained'])} |"
             )
-    if "counting_sigma_kg" in res:
+    if "counting_sigma_kg" in res and "counting_sigma_rel" in res:
+        lines += [
+            "",
+            "Counting: class probabilities from N(mass, sd), sd = sqrt("
+            f"{res['counting_sigma_kg']:.2f}^2 + ({res['counting_sigma_rel']:.3f} mass)^2) kg.",
+        ]
+    elif "counting_sigma_kg" in res:
         lines += [
             "",
             f"Counting: class probabilities from N(mass, {res['counting_sigma_kg']:.2f} kg).",
         ]
-    lines += [
-        "",
-        "Temperatures: "
-        + ", ".join(
-            f"{h} T = {v['temperature']:.3f}" + ("" if v["calibrated"] else " (uncalibrated)")
-            for h, v in res["temperatures"].items()
-        ),
-    ]
+    if res["temperatures"]:  # none when only the counting model is scored
+        lines += [
+            "",
+            "Temperatures: "
+            + ", ".join(
+                f"{h} T = {v['temperature']:.3f}" + ("" if v["calibrated"] else " (uncalibrated)")
+                for h, v in res["temperatures"].items()
+            ),
+        ]
     det = res.get("detector")
     if det and det.get("frames"):
         lines += [

@@ -62,7 +62,8 @@ COUNTING_HEAD = "counting"
 #: Payload classifier heads of :class:`VisionPipeline`: the paper's two (``classifier_<head>.pt``,
 #: temperature from ``calibration.json``) and the item-density counting model
 #: (:mod:`perception.counting`, ``counting_density.pt``; its class probabilities come from
-#: N(mass, sigma) with sigma the validation RMSE, already calibrated: temperature 1).
+#: N(mass, sd), sd fitted on the validation residuals (``counting.json``), already calibrated:
+#: temperature 1).
 CLASSIFIER_HEADS = ("cnn", "attention", COUNTING_HEAD)
 #: Detector heads of :class:`VisionPipeline` -> weights file: the shipped one and the one
 #: retrained on domain-randomised frames (docs/perception.md, "Detector head retrained ...").
