@@ -195,6 +195,27 @@ def test_exolifts_own_summary_keys_are_reserved():
     assert itf.checked_parameters("L", Law()) == {"k": 2.0}
 
 
+@pytest.mark.parametrize("level", ["policy", "torque_loop"])
+def test_under_the_papers_law_its_gains_are_reserved_too(level):
+    """A user payload policy or torque loop runs under the paper's law, whose gains
+    (``LawParams``' fields) ``summary.json`` lists beside the user's parameters: a user
+    parameter of that name is refused at those levels, and only there."""
+    import dataclasses
+
+    from exolift.controllers.law import LawParams
+
+    gains = {f.name for f in dataclasses.fields(LawParams)}
+    assert gains == {"k_theta", "k_v", "alpha_e", "omega_e", "a_e", "eps"}
+    assert itf.reserved_parameters(level) == itf.RESERVED_PARAMETERS | gains
+    obj = type("P", (), {"parameters": lambda s: {"k_v": 1.0, "mine": 2.0}})()
+    with pytest.raises(ControllerError) as e:
+        itf.checked_parameters("mylab:P", obj, level)
+    names(str(e.value), "mylab:P", "k_v", "rename them")
+    for other in ("law", "cascade", None):  # a law or cascade of one's own: no paper gains
+        assert itf.reserved_parameters(other) == itf.RESERVED_PARAMETERS
+        assert itf.checked_parameters("mylab:P", obj, other) == {"k_v": 1.0, "mine": 2.0}
+
+
 def test_ablations_aimed_at_a_replaced_part_are_refused():
     itf.check_ablations("law", ["dob", "sea", "payload"])
     itf.check_ablations("torque_loop", ["velocity_term"])

@@ -376,6 +376,23 @@ def test_a_sea_rate_that_is_not_substeps_times_physics_names_the_fix(kw, message
     )
 
 
+def test_the_sub_step_hint_tolerates_rounding_relative_to_the_ratio():
+    """The hint "set sea_substeps=N" is given when the SEA rate is N physics rates within a
+    relative 1e-6 of N (the tolerance scales with the ratio, as the match's does): 2000.0015
+    Hz on 1 kHz physics is 2 x 1.00000075, within it; 2000.003 Hz (1.5e-6) is not."""
+    r = Rates(physics_hz=1000.0, sea_hz=2000.0015, sea_substeps=3)
+    assert msg_of(RateError, r.validate) == (
+        "sea_hz=2000 Hz is not sea_substeps=3 x physics_hz=1000 Hz; set sea_substeps=2"
+    )
+    r = Rates(physics_hz=1000.0, sea_hz=2000.003, sea_substeps=3)
+    assert msg_of(RateError, r.validate).endswith("set sea_hz=3000 or change the physics timestep")
+    # without sub-steps: the offer of sub-steps follows the same tolerance
+    r = Rates(physics_hz=1000.0, sea_hz=2000.0015)
+    assert msg_of(RateError, r.validate).endswith(", or sub-step the SEA loop (sea_substeps=2)")
+    r = Rates(physics_hz=1000.0, sea_hz=2000.003)
+    assert msg_of(RateError, r.validate).endswith("or change the physics timestep")
+
+
 def test_the_sub_step_match_tolerates_rounding():
     r = Rates(physics_hz=500.0, sea_hz=1000.0 * (1 + 5e-7), sea_substeps=2).validate()
     assert r.sea_substeps == 2
