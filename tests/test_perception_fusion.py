@@ -203,3 +203,44 @@ def test_pipeline_metrics_report_selection_and_classification_separately():
     assert m["selection_accuracy"] == 0.75 and m["classification_accuracy"] == 0.5
     assert m["selection_x_classification"] == 0.375 and m["abstentions"] == 1
     assert m["accuracy"] == 0.25
+    # every lift is in the confusion matrix, the abstention in the "none" column (pandas'
+    # string dtype holds the missing class as NaN, not None), and so is the right class on
+    # the wrong box (not a decision for the lifted box)
+    assert m["confusion_matrix"]["columns_predicted"] == ["light", "medium", "heavy", "none"]
+    assert m["confusion_matrix"]["counts"] == [[1, 0, 0, 1], [0, 0, 0, 1], [0, 1, 0, 0]]
+    assert m["precision"] == {"light": 1.0, "medium": 0.0, "heavy": None}
+
+
+def test_with_the_insoles_the_camera_is_scored_on_its_own_decisions():
+    """Fused perception: the decision in force at onset is the insoles' (source reactive);
+    the camera's own decision in force at onset (decisions.parquet's vision_* columns) is
+    scored apart, as the paper's pipeline accuracy is its camera's."""
+    import pandas as pd
+
+    from exolift.experiments.analysis.stats import pipeline_metrics, vision_decisions
+
+    d = pd.DataFrame(
+        {
+            "subject_id": ["s0"] * 3,
+            "box_id": ["b0", "b1", "b2"],
+            "true_class": ["light", "medium", "heavy"],
+            "predicted_class": ["light", "medium", "heavy"],
+            "correct_before_onset": [True, True, True],
+            "seen_box": ["b0", "b1", "b2"],
+            "abstained": [False, False, False],
+            "source": ["reactive"] * 3,
+            "vision_predicted_class": ["light", None, "medium"],
+            "vision_decided_at_s": [1.0, 2.0, 3.0],
+            "vision_seen_box": ["b0", "b1", "b2"],
+            "vision_abstained": [False, True, False],
+            "vision_correct_before_onset": [True, False, False],
+        }
+    )
+    assert pipeline_metrics(d)["accuracy"] == 1.0  # the insoles were right every time
+    v = pipeline_metrics(vision_decisions(d))
+    assert v["accuracy"] == pytest.approx(1 / 3) and v["abstentions"] == 1
+    assert v["classification_accuracy"] == 0.5  # of the two it classified, one right
+    assert v["confusion_matrix"]["counts"] == [[1, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]]
+    # vision alone (or no insoles' rows): nothing to split
+    assert vision_decisions(d.assign(source="vision")) is None
+    assert vision_decisions(d.drop(columns=["vision_seen_box"])) is None

@@ -449,13 +449,33 @@ def headline_rows(results: pd.DataFrame, opt: dict | None, st: dict | None) -> l
             }
         )
     if st and "pipeline" in st:
-        p = st["pipeline"]
+        # the paper's accuracy is its camera pipeline's: with fused (or reactive) perception
+        # the decision in force at onset is mostly the insoles', so the paper's numbers are
+        # compared with the camera's own decisions, and the fused accuracy is shown apart
+        fused = "pipeline_vision" in st
+        p = st["pipeline_vision"] if fused else st["pipeline"]
+        if fused:
+            f = st["pipeline"]
+            nf = f["n_decisions"]
+            lo, hi = wilson(int(round(f["accuracy"] * nf)), nf)
+            rows.append(
+                {
+                    "quantity": "fused accuracy % (vision, then the insoles)",
+                    "virtual": _f(100 * f["accuracy"]),
+                    "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
+                    "n": nf,
+                    "paper": "-",
+                    "verdict": "not in the paper (its future work); not compared",
+                }
+            )
         n = p["n_decisions"]
         k = int(round(p["accuracy"] * n))
         lo, hi = wilson(k, n)
         rows.append(
             {
-                "quantity": "pipeline accuracy %",
+                "quantity": "vision pipeline accuracy % (its own decisions)"
+                if fused
+                else "pipeline accuracy %",
                 "virtual": _f(100 * p["accuracy"]),
                 "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
                 "n": n,
@@ -473,7 +493,7 @@ def headline_rows(results: pd.DataFrame, opt: dict | None, st: dict | None) -> l
             pv = stats.PAPER_STATS["precision_pct"][c]
             rows.append(
                 {
-                    "quantity": f"pipeline precision % ({c})",
+                    "quantity": f"{'vision ' if fused else ''}pipeline precision % ({c})",
                     "virtual": _f(100 * prec),
                     "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
                     "n": npred,

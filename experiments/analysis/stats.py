@@ -81,8 +81,16 @@ def pipeline_metrics(decisions: pd.DataFrame, classes: Sequence[str] = CLASSES) 
     if len(decisions) == 0:
         raise AnalysisError("no pipeline decisions to evaluate")
     d = decisions.copy()
-    pred = d["predicted_class"].where(d["predicted_class"].notna(), None)
-    pred = pred.map(lambda v: None if v is None or str(v) in ("", "-1", "none") else str(v))
+    # no class (an abstention, no decision): None, also where pandas holds it as NaN (its
+    # string dtype turns None into NaN, which str() would make the class "nan")
+    pred = pd.Series(
+        [
+            None if v is None or pd.isna(v) or str(v) in ("", "-1", "none") else str(v)
+            for v in d["predicted_class"]
+        ],
+        index=d.index,
+        dtype=object,
+    )
     if {"decided_at_s", "lift_onset_s"} <= set(d.columns):
         on_time = (d["decided_at_s"].astype(float) <= d["lift_onset_s"].astype(float)).fillna(False)
     elif "correct_before_onset" in d.columns:
@@ -131,6 +139,34 @@ def pipeline_metrics(decisions: pd.DataFrame, classes: Sequence[str] = CLASSES) 
         "definition": "a lift counts as correct only if the right class was decided before "
         "the lift's onset; no or late decision = 'none'",
     }
+
+
+#: decisions.parquet's columns of the camera's own decision in force at onset, and the
+#: pipeline_metrics columns they stand for.
+VISION_COLUMNS = {
+    "vision_predicted_class": "predicted_class",
+    "vision_decided_at_s": "decided_at_s",
+    "vision_seen_box": "seen_box",
+    "vision_abstained": "abstained",
+    "vision_correct_before_onset": "correct_before_onset",
+}
+
+
+def vision_decisions(decisions: pd.DataFrame) -> pd.DataFrame | None:
+    """The vision pipeline's own decisions (one row per lift) where the decision in force at
+    onset may come from the insoles (``source`` ``reactive``: ``fused`` or ``reactive``
+    perception), as :func:`pipeline_metrics` reads them; None where the table has no such
+    rows (vision alone, oracle, confusion) or lacks the vision columns (older tables)."""
+    if "source" not in decisions.columns or not (decisions["source"] == "reactive").any():
+        return None
+    if not set(VISION_COLUMNS) <= set(decisions.columns):
+        return None
+    keep = ("subject_id", "trial_id", "box_id", "true_class", "lift_onset_s")
+    out = decisions[[c for c in keep if c in decisions.columns]].copy()
+    for src, dst in VISION_COLUMNS.items():
+        out[dst] = decisions[src].to_numpy()
+    out["source"] = "vision"
+    return out
 
 
 def _selection_metrics(d: pd.DataFrame, pred: pd.Series) -> dict:
@@ -470,6 +506,9 @@ def validation_stats(
         out["lmm_discomfort"] = fit_lmm(q, "j_dsc", fixed=("assistance_type", "payload_class"))
     if decisions is not None and len(decisions):
         out["pipeline"] = pipeline_metrics(decisions)
+        vision = vision_decisions(decisions)
+        if vision is not None:
+            out["pipeline_vision"] = pipeline_metrics(vision)
     summ = reduction_summary(results)
     out["back_reduction"] = summ.to_dict("records")
     out["paper"] = PAPER_STATS

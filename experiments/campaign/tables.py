@@ -176,6 +176,14 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
         on_time = [d for d in mine if d["decided_at_s"] <= c["onset_s"]]
         d = (on_time or mine or [None])[-1]
         true = cls.get(box) or (PAYLOAD_CLASSES[d["true_class"]] if d else None)
+        # the camera's own decision in force at onset: the decision itself in vision mode;
+        # with fused (or reactive) perception the insoles' class replaces it at lift-off, so
+        # the vision pipeline (the paper's measured quantity) is scored on its own too
+        vis = [x for x in on_time if x.get("source") == "vision"]
+        v = vis[-1] if vis else None
+        v_class = None
+        if v is not None and 0 <= int(v["predicted_class"]) < 3:
+            v_class = PAYLOAD_CLASSES[int(v["predicted_class"])]
         rows.append(
             {
                 "subject_id": subject_id,
@@ -193,6 +201,17 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
                 "seen_box": None if d is None else d.get("seen_box"),
                 "abstained": bool(d is not None and d.get("abstained", False)),
                 "source": None if d is None else d.get("source"),
+                "vision_predicted_class": v_class,
+                "vision_decided_at_s": None if v is None else float(v["decided_at_s"]),
+                "vision_seen_box": None if v is None else v.get("seen_box"),
+                "vision_abstained": bool(v is not None and v.get("abstained", False)),
+                "vision_correct_before_onset": bool(
+                    v is not None
+                    and v.get("seen_box") == box
+                    and not v.get("abstained", False)
+                    and v_class is not None
+                    and v_class == true
+                ),
             }
         )
     return rows
