@@ -138,3 +138,34 @@ def test_crash_while_drawing_keeps_previous_figures(tmp_path, monkeypatch):
     assert (tmp_path / "report.md").read_text() == before
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == figs
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_with_the_insoles_the_paper_is_compared_with_the_camera_only():
+    """stats.json with ``pipeline_vision`` (fused perception): the paper's 82.41 % is
+    compared with the camera's own accuracy; the fused accuracy gets a row with no paper
+    value and no verdict against it."""
+
+    def metrics(acc, n):
+        cm = [[n // 3, 0, 0, 0], [0, n // 3, 0, 0], [0, 0, n // 3, 0]]
+        return {
+            "n_decisions": n,
+            "accuracy": acc,
+            "precision": {"light": 1.0, "medium": 1.0, "heavy": 1.0},
+            "confusion_matrix": {"rows_true": ["light", "medium", "heavy"], "counts": cm},
+        }
+
+    st = {"pipeline": metrics(1.0, 45), "pipeline_vision": metrics(20 / 45, 45)}
+    results = synthetic_results(2, seed=1)
+    rows = {r["quantity"]: r for r in report.headline_rows(results, None, st)}
+    fused = rows["fused accuracy % (vision, then the insoles)"]
+    assert fused["virtual"] == "100.00" and fused["paper"] == "-"
+    assert "not compared" in fused["verdict"]
+    vis = rows["vision pipeline accuracy % (its own decisions)"]
+    assert vis["virtual"] == "44.44" and vis["paper"] == "82.41"
+    assert "disagrees" in vis["verdict"]
+    assert "pipeline accuracy %" not in rows  # no row compares the fused accuracy with it
+    # without the insoles: the one row, as before
+    rows = {
+        r["quantity"] for r in report.headline_rows(results, None, {"pipeline": st["pipeline"]})
+    }
+    assert "pipeline accuracy %" in rows and not any(r.startswith("fused") for r in rows)
