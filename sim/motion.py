@@ -60,6 +60,11 @@ class MotionError(ExoliftError):
     """A motion that cannot be built (box out of reach, bad timing)."""
 
 
+class OutOfReachError(MotionError):
+    """The deepest balanced posture of a style, within the joint ranges, leaves the hands
+    above the handles."""
+
+
 class MotionParamError(MotionError, InvalidInputError):
     """A :class:`MotionParams` field of the wrong type or out of its range."""
 
@@ -390,7 +395,7 @@ def solve_depth(
             a, b = (mid, b) if feasible(mid) else (a, mid)
         hi = a
     if z_at(hi) > hand_z:
-        raise MotionError(
+        raise OutOfReachError(
             f"the handles at {hand_z:.2f} m are out of reach for this subject in this style "
             "(balanced, within the joint ranges); use a taller box or another style"
         )
@@ -422,8 +427,42 @@ def reach_for_box(
 
     Hands that would come down on the box's near half (a tall subject's, or a squat's) reach
     forward instead: the shoulders flex a little more, in 2-degree steps, and the depth is
-    solved again. Returns the style, the depth and the balanced pose's ``info``.
+    solved again. A style whose deepest balanced posture cannot bring the hands down to the
+    handles bends the knees more, as people do when a load is too low to reach with their
+    usual technique: its bottom angles are blended towards the squat style's in steps of
+    :data:`SQUAT_BLEND_STEP` until the handles are in reach (a style that reaches them is
+    used as it is). Returns the style, the depth and the balanced pose's ``info``.
     """
+    for k in range(int(round(1.0 / SQUAT_BLEND_STEP)) + 1):
+        st = style if k == 0 else towards_squat(style, k * SQUAT_BLEND_STEP)
+        try:
+            return _reach_for_box(kin, st, hand_z, box_depth_m, box_mass_kg=box_mass_kg)
+        except OutOfReachError:
+            if k == int(round(1.0 / SQUAT_BLEND_STEP)):
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+#: Step of the blend towards the squat style when a style cannot reach the handles.
+SQUAT_BLEND_STEP = 0.1
+
+
+def towards_squat(style: SubjectStyle, w: float) -> SubjectStyle:
+    """``style`` with its bottom angles a fraction ``w`` of the way to the squat style's."""
+    sq = STYLE_BOTTOM_DEG["squat"]
+    return replace(
+        style, bottom_deg={k: (1.0 - w) * v + w * sq[k] for k, v in style.bottom_deg.items()}
+    )
+
+
+def _reach_for_box(
+    kin: HumanKinematics,
+    style: SubjectStyle,
+    hand_z: float,
+    box_depth_m: float,
+    *,
+    box_mass_kg: float,
+) -> tuple[SubjectStyle, float, dict]:
     for extra in range(0, 62, 2):
         st = replace(style, arm_lead_deg=style.arm_lead_deg + extra)
         depth = solve_depth(kin, st, hand_z, box_mass_kg=box_mass_kg)

@@ -230,3 +230,51 @@ def test_segmentation_recovers_known_cycles():
         assert seg.start_s == pytest.approx(start + u_cross, abs=0.006)
         assert seg.end_s == pytest.approx(onset + (1 - u_cross) * (end - onset), abs=0.006)
         assert onset <= seg.onset_s < onset + 0.1
+
+
+def test_a_style_that_cannot_reach_low_handles_bends_the_knees_more():
+    """A subject whose own style (here a stoop with half the usual bottom angles) cannot
+    bring the hands down to 0.18 m handles blends its bottom posture towards the squat until
+    it can (the hands then at the handles, the knees more flexed, the style otherwise the
+    same); a style that reaches them is used unchanged."""
+    from dataclasses import replace
+
+    from exolift.sim.motion import (
+        STYLE_BOTTOM_DEG,
+        HumanKinematics,
+        OutOfReachError,
+        SubjectStyle,
+        reach_for_box,
+        solve_depth,
+        towards_squat,
+    )
+
+    kin = HumanKinematics(Subject(1.76, 72.0, id="m"))
+    stoop = SubjectStyle(
+        bottom_deg=dict(STYLE_BOTTOM_DEG["stoop"]),
+        elbow_deg=12.0,
+        timing_scale=1.0,
+        arm_lead_deg=0.0,
+        neck_deg=-10.0,
+    )
+    hand_z, depth_m, mass = 0.18, 0.3, 10.0
+    st, _, info = reach_for_box(kin, stoop, 0.35, depth_m, box_mass_kg=mass)
+    assert st.bottom_deg == stoop.bottom_deg  # reachable: the subject's own style
+    shallow = replace(stoop, bottom_deg={k: 0.5 * v for k, v in stoop.bottom_deg.items()})
+    with pytest.raises(OutOfReachError):
+        solve_depth(kin, shallow, hand_z, box_mass_kg=mass)
+    st, depth, info = reach_for_box(kin, shallow, hand_z, depth_m, box_mass_kg=mass)
+    assert info["hands"][1] == pytest.approx(hand_z, abs=2e-3)
+    assert st.bottom_deg["knee_flexion"] > shallow.bottom_deg["knee_flexion"]
+    # the first blend that reaches: the one before it does not
+    w = next(
+        k / 10
+        for k in range(1, 11)
+        if towards_squat(shallow, k / 10).bottom_deg["knee_flexion"]
+        == pytest.approx(st.bottom_deg["knee_flexion"])
+    )
+    with pytest.raises(OutOfReachError):
+        solve_depth(kin, towards_squat(shallow, w - 0.1), hand_z, box_mass_kg=mass)
+    assert (st.elbow_deg, st.timing_scale, st.neck_deg) == (12.0, 1.0, -10.0)
+    assert towards_squat(shallow, 1.0).bottom_deg == pytest.approx(STYLE_BOTTOM_DEG["squat"])
+    assert issubclass(OutOfReachError, MotionError)
