@@ -433,13 +433,25 @@ def reach_for_box(
     :data:`SQUAT_BLEND_STEP` until the handles are in reach (a style that reaches them is
     used as it is). Returns the style, the depth and the balanced pose's ``info``.
     """
-    for k in range(int(round(1.0 / SQUAT_BLEND_STEP)) + 1):
-        st = style if k == 0 else towards_squat(style, k * SQUAT_BLEND_STEP)
+    steps = int(round(1.0 / SQUAT_BLEND_STEP))
+    for k in range(steps + 1):
+        base = style if k == 0 else towards_squat(style, k * SQUAT_BLEND_STEP)
         try:
-            return _reach_for_box(kin, st, hand_z, box_depth_m, box_mass_kg=box_mass_kg)
+            for extra in range(0, 62, 2):
+                st = replace(base, arm_lead_deg=base.arm_lead_deg + extra)
+                depth = solve_depth(kin, st, hand_z, box_mass_kg=box_mass_kg)
+                _, info = kin.pose(posture(kin, st, depth), box_mass_kg=box_mass_kg)
+                toe_x = info["ankle_x"] + kin.toe_ahead
+                if info["hands"][0] >= toe_x + TOE_CLEARANCE_M + 0.5 * box_depth_m:
+                    return st, depth, info
         except OutOfReachError:
-            if k == int(round(1.0 / SQUAT_BLEND_STEP)):
+            if k == steps:
                 raise
+            continue
+        raise MotionError(
+            "the box cannot be reached without stepping on it in this style; "
+            "use another style or a smaller box"
+        )
     raise AssertionError("unreachable")  # pragma: no cover
 
 
@@ -452,27 +464,6 @@ def towards_squat(style: SubjectStyle, w: float) -> SubjectStyle:
     sq = STYLE_BOTTOM_DEG["squat"]
     return replace(
         style, bottom_deg={k: (1.0 - w) * v + w * sq[k] for k, v in style.bottom_deg.items()}
-    )
-
-
-def _reach_for_box(
-    kin: HumanKinematics,
-    style: SubjectStyle,
-    hand_z: float,
-    box_depth_m: float,
-    *,
-    box_mass_kg: float,
-) -> tuple[SubjectStyle, float, dict]:
-    for extra in range(0, 62, 2):
-        st = replace(style, arm_lead_deg=style.arm_lead_deg + extra)
-        depth = solve_depth(kin, st, hand_z, box_mass_kg=box_mass_kg)
-        _, info = kin.pose(posture(kin, st, depth), box_mass_kg=box_mass_kg)
-        toe_x = info["ankle_x"] + kin.toe_ahead
-        if info["hands"][0] >= toe_x + TOE_CLEARANCE_M + 0.5 * box_depth_m:
-            return st, depth, info
-    raise MotionError(
-        "the box cannot be reached without stepping on it in this style; "
-        "use another style or a smaller box"
     )
 
 
