@@ -51,7 +51,7 @@ _PACKAGES = (
     "exolift.assets",
 )
 #: The libraries whose version the key covers (they compute the cached results).
-_LIBRARIES = ("mujoco", "numpy", "scipy")
+_LIBRARIES = ("mujoco", "numpy", "scipy", "numba")
 
 
 def cache_dir() -> Path | None:

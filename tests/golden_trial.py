@@ -24,8 +24,18 @@ The cases (:data:`CASES`): the mean subject (1.76 m, 72 kg), seed 7, 10 kg,
 Each file ``tests/golden/<case>.npz`` holds every series of :data:`SERIES` at the trial's
 200 Hz (float64, compressed) and the summary metrics of :data:`METRICS` (``metrics``, JSON).
 tests/test_golden.py compares a fresh run with 1e-4 relative tolerance plus 1e-4 of each
-series' range (not bitwise: other vector instructions must not fail it), and names the series
-and the first time where they differ.
+series' range, and names the series and the first time where they differ.
+
+The tolerance does not absorb a change of rounding. Measured when the human's drive moved to
+compiled kernels (issue 15; its dot products sum in another order, 2e-11 relative at most per
+tick): a 1e-15 relative change of the tracking gain ``kp`` alone moves ``motor_current_a`` by
+up to 1.3 A and ``tau_spring_nm`` by 0.1 Nm from ~5.7 s into ``baseline_low``, as large as
+the kernels' change did. The likely amplifiers are the plant's discrete parts: the encoders'
+quantisation (a last-bit difference flips a count), Coulomb friction's sign and the
+watchdog's ramp timing (``validation_static``'s ramp starts one tick earlier, 5.4 Nm of
+``tau_cmd_nm`` at that tick). The law's own series (``tau_cmd_nm``, the estimates) move only
+where such an event shifts. So the files hold one machine's arithmetic: regenerate them
+after a change of rounding too (and say so in the commit).
 """
 
 from __future__ import annotations

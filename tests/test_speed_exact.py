@@ -4,8 +4,9 @@ The fast path (the muscle-free physics model, ``mj_inverseSkip`` after ``mj_step
 recorder's preallocated buffers) is run against the previous one (the physics model with its
 disabled muscles, the full ``mj_inverse``) on short trials: the logs, the static-optimisation
 activations and the EMG must be bitwise the same. The human's 1 kHz computed torque on
-precomputed reference states and work buffers is run against the per-tick one (a copy of the
-previous code below) the same way.
+precomputed reference states and work buffers, in compiled kernels, is run against the per-tick
+numpy one (a copy of the previous code below) from the same state at every tick: they agree to
+rounding.
 """
 
 from __future__ import annotations
@@ -134,95 +135,107 @@ def test_muscle_free_physics_model_and_its_muscled_twin():
 # -- the human's computed torque at 1 kHz: precomputed reference, buffers, views (issue 15) --
 
 
-class _PerTickHumanDrive(human_drive.HumanDrive):
-    """The human's control as it was before the precomputed reference states and the work
-    buffers: ``coords_to_state`` at every tick, fancy-index gathers, fresh arrays, the
-    ``efc_type`` check of the constraint rows (and that the fast ``d.ne`` test agrees)."""
+def _numpy_control(h, k, held, log_now):
+    """The human's control as numpy code at every tick (the path before the precomputed
+    reference states, the work buffers and the compiled kernels): ``coords_to_state`` at the
+    tick, fancy-index gathers, fresh arrays, BLAS products and LAPACK ``dposv``."""
+    s = h.scene
+    m, d = s.model, s.data
+    passive = h.lumbar.apply(d)
+    vh, jv = s.human_v, s.j_vadr
+    q_ref, v_ref, acc_ref = coords_to_state(h.c[k], h._cd[k], h._cdd[k])
+    r = s.root_qadr
+    e = np.empty(6 + len(jv))
+    e[:3] = q_ref[:3] - d.qpos[r : r + 3]
+    quat_err = np.zeros(3)
+    mujoco.mju_subQuat(quat_err, q_ref[3:7], d.qpos[r + 3 : r + 7])
+    e[3:6] = quat_err
+    e[6:] = q_ref[7:] - d.qpos[s.j_qadr]
+    ed = v_ref - d.qvel[vh]
+    a_full = h.a_full
+    a_full[:] = h.qacc_prev
+    a_full[vh] = acc_ref + h.kp * e + h.kd * ed
+    _numpy_followers(h, a_full, held)
+    d.qacc[:] = a_full
+    mujoco.mj_inverseSkip(m, d, human_drive._SKIP_STAGE, 0)
+    d.nisland = 0
+    tau = d.qfrc_inverse.copy()
+    if not h.guide_all[k]:
+        h.ground_wrench(tau)  # the numpy form of the ground wrench
+    tj = tau[jv]
+    tj[h._l5_j] += passive
+    tj = np.clip(tj, -s.reserve_lim, s.reserve_lim)
+    d.ctrl[s.reserve] = tj
+    res = tau[h._rv].copy()
+    d.qfrc_applied[h._rv] = res
+    h.residual[:] = res
+    return (res, float(np.sqrt(np.mean(e[6:] ** 2)))) if log_now else None
 
-    ne_checks: list
 
-    def control(self, k, held, log_now):
-        s = self.scene
-        m, d = s.model, s.data
-        passive = self.lumbar.apply(d)
-        vh, jv = s.human_v, s.j_vadr
-        q_ref, v_ref, acc_ref = coords_to_state(self.c[k], self._cd[k], self._cdd[k])
-        e = np.empty(6 + len(jv))
-        e[:3] = q_ref[:3] - d.qpos[self._rq]
-        quat_err = np.zeros(3)
-        mujoco.mju_subQuat(quat_err, q_ref[3:7], d.qpos[self._rquat])
-        e[3:6] = quat_err
-        e[6:] = q_ref[7:] - d.qpos[s.j_qadr]
-        ed = v_ref - d.qvel[vh]
-        a_full = self.a_full
-        a_full[:] = self.qacc_prev
-        a_full[vh] = acc_ref + self.kp * e + self.kd * ed
-        self.follower_dynamics(a_full, held)
-        d.qacc[:] = a_full
-        mujoco.mj_inverseSkip(m, d, human_drive._SKIP_STAGE, 0)
-        d.nisland = 0
-        tau = d.qfrc_inverse.copy()
-        if not self.guide_all[k]:
-            self.ground_wrench(tau)
-        tj = tau[jv]
-        tj[self._l5_j] += passive
-        tj = np.clip(tj, -s.reserve_lim, s.reserve_lim)
-        d.ctrl[s.reserve] = tj
-        res = tau[self._rv].copy()
-        d.qfrc_applied[self._rv] = res
-        self.residual[:] = res
-        return (res, float(np.sqrt(np.mean(e[6:] ** 2)))) if log_now else None
+def _numpy_followers(h, a_full, held):
+    s = h.scene
+    m, d = s.model, s.data
+    plan = h._plan(held)
+    if plan.other.size == 0:
+        return
+    h.constrained(held)  # raises unless the rows are the expected equality rows
+    h.ne_checks.append(plan.n_rows == 0 or d.ne == plan.n_rows)
+    other, nr = plan.other, plan.n_rows
+    mask = np.zeros(m.nv, dtype=bool)
+    mask[other] = True
+    rhs, sol = np.zeros_like(plan.rhs), np.zeros_like(plan.sol)
+    tau_o = rhs[0]
+    tau_o[other] = d.qfrc_passive[other] - d.qfrc_bias[other]
+    if plan.act.size:
+        tau_o[plan.act_dof] += plan.act_gear * d.ctrl[plan.act]
+    if nr == 0:
+        mujoco.mj_solveM(m, d, sol[:1], rhs[:1])
+        a_full[other] = sol[0, other]
+        return
+    jac = d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)[:nr]
+    np.multiply(jac, mask, out=rhs[1:])
+    mujoco.mj_solveM(m, d, sol, rhs)
+    sol[:, ~mask] = 0.0
+    minv_tau = sol[0, other]
+    jo, minv_jt = rhs[1:, other], sol[1:, other]
+    a_mat = jo @ minv_jt.T
+    a_mat.flat[:: nr + 1] += d.efc_R[:nr]
+    b = d.efc_aref[:nr] - jac[:, s.human_v] @ a_full[s.human_v] - jo @ minv_tau
+    _, f, info = human_drive._dposv(a_mat, b, overwrite_a=1, overwrite_b=1)
+    assert info == 0
+    a_full[other] = minv_tau + minv_jt.T @ f
 
-    def ground_wrench(self, tau):
-        s = self.scene
-        m, d = s.model, s.data
-        jac = self._jfeet
-        for k, site in enumerate(s.soles):
-            mujoco.mj_jacSite(m, d, jac[6 * k : 6 * k + 3], jac[6 * k + 3 : 6 * k + 6], site)
-        rv = self._rv
-        a = jac[:, rv].T * self._wscale
-        _, y, info = human_drive._dposv(a @ a.T, tau[rv], overwrite_a=1)
-        assert info == 0
-        w = a.T @ y * self._wscale
-        tau[s.human_v] -= jac[:, s.human_v].T @ w
 
-    def follower_dynamics(self, a_full, held):
-        s = self.scene
-        m, d = s.model, s.data
-        plan = self._plan(held)
-        if plan.other.size == 0:
-            return
-        self.constrained(held)  # raises unless the rows are the expected equality rows
-        self.ne_checks.append(plan.n_rows == 0 or d.ne == plan.n_rows)
-        other, mask, nr = plan.other, plan.mask, plan.n_rows
-        rhs, sol = np.zeros_like(plan.rhs), np.zeros_like(plan.sol)
-        tau_o = rhs[0]
-        tau_o[other] = d.qfrc_passive[other] - d.qfrc_bias[other]
-        if plan.act.size:
-            tau_o[plan.act_dof] += plan.act_gear * d.ctrl[plan.act]
-        if nr == 0:
-            mujoco.mj_solveM(m, d, sol[:1], rhs[:1])
-            a_full[other] = sol[0, other]
-            return
-        jac = d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)[:nr]
-        np.multiply(jac, mask, out=rhs[1:])
-        mujoco.mj_solveM(m, d, sol, rhs)
-        sol[:, plan.not_mask] = 0.0
-        minv_tau = sol[0, other]
-        jo, minv_jt = rhs[1:, other], sol[1:, other]
-        a_mat = jo @ minv_jt.T
-        a_mat.flat[:: nr + 1] += d.efc_R[:nr]
-        b = d.efc_aref[:nr] - jac[:, s.human_v] @ a_full[s.human_v] - jo @ minv_tau
-        _, f, info = human_drive._dposv(a_mat, b, overwrite_a=1, overwrite_b=1)
-        assert info == 0
-        a_full[other] = minv_tau + minv_jt.T @ f
+class _CheckedHumanDrive(human_drive.HumanDrive):
+    """At every tick, the numpy control from the state, then the state put back and the
+    compiled one from the same state: their outputs are kept for comparison."""
 
     def prepare(self, n_steps, sink_m):
         super().prepare(n_steps, sink_m)
         ref = self.scene.reference
         tt = np.minimum(np.arange(n_steps + 1) * self.spec.physics_dt_s, ref.duration_s)
         self._cd, self._cdd = ref._d1(tt), ref._d2(tt)
-        self.ne_checks = []
+        self.ne_checks, self.pairs = [], []
+        self._saved = mujoco.MjData(self.scene.model)
+
+    def _outputs(self):
+        d = self.scene.data
+        return np.concatenate([d.ctrl, d.qfrc_applied, d.qacc, d.qfrc_inverse, self.residual])
+
+    def control(self, k, held, log_now):
+        m, d = self.scene.model, self.scene.data
+        mujoco.mj_copyData(self._saved, m, d)
+        a_saved = self.a_full.copy()
+        ref = _numpy_control(self, k, held, log_now)
+        numpy_out = self._outputs()
+        mujoco.mj_copyData(d, m, self._saved)
+        self.a_full[:] = a_saved
+        out = super().control(k, held, log_now)
+        self.pairs.append((k, numpy_out, self._outputs()))
+        if log_now:
+            assert np.array_equal(out[0], ref[0]) or np.allclose(out[0], ref[0], 1e-9, 1e-9)
+            assert out[1] == ref[1]  # the tracking error: the same elementwise arithmetic
+        return out
 
 
 def _trial_arrays(trial) -> dict[str, np.ndarray]:
@@ -250,27 +263,31 @@ def test_reference_states_are_coords_to_state_of_every_step():
 
 
 @pytest.mark.parametrize("condition", ["strong", "no_exo"])
-def test_buffered_human_control_is_bitwise_the_per_tick_one(condition, monkeypatch):
-    """The 1 kHz computed torque on precomputed states, views and buffers, against the per-tick
-    one (coords_to_state, gathers, fresh arrays), through a lift with a 15 kg box (grasp,
-    couplings, ground wrench, walking with the feet off): every log column, the state and the
-    torques bitwise; and the constraint rows' count test agrees with the efc_type one."""
+def test_compiled_human_control_is_the_numpy_one(condition, monkeypatch):
+    """The 1 kHz computed torque on precomputed states and buffers, in the compiled kernels,
+    against the per-tick numpy one (coords_to_state, gathers, fresh arrays, BLAS, LAPACK) from
+    the same state at every tick through a lift with a 15 kg box (grasp, couplings, ground
+    wrench, walking with the feet off): the controls, the applied root residual, the desired
+    accelerations and the inverse dynamics agree to rounding (the kernels' dot products sum
+    in index order, BLAS's in blocks); and the constraint rows' count test agrees with the
+    efc_type one."""
     spec = TrialSpec(protocol="baseline", condition=condition, payload_kg=15.0, motion=SHORT)
-    runs = []
-    for cls in (human_drive.HumanDrive, _PerTickHumanDrive):
-        monkeypatch.setattr(engine, "HumanDrive", cls)
-        trial = Trial(spec)
-        trial.start()
-        while not trial.done:
-            trial.step()
-        assert trial.events.grasp_log  # the box was lifted
-        runs.append((_trial_arrays(trial), trial.human))
-    (a, _), (b, slow) = runs
-    assert slow.ne_checks and all(slow.ne_checks)
-    assert a.keys() == b.keys()
-    for k in a:
-        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
-        assert np.array_equal(a[k], b[k], equal_nan=True), k
+    monkeypatch.setattr(engine, "HumanDrive", _CheckedHumanDrive)
+    trial = Trial(spec)
+    trial.start()
+    while not trial.done:
+        trial.step()
+    h = trial.human
+    assert trial.events.grasp_log  # the box was lifted
+    assert h.ne_checks and all(h.ne_checks)
+    assert len(h.pairs) > trial.n_steps  # every tick of the run (and the pre-roll's)
+    worst = 0.0
+    for k, a, b in h.pairs:
+        scale = np.maximum(np.abs(a), 1.0)
+        err = float(np.max(np.abs(a - b) / scale))
+        worst = max(worst, err)
+        assert err < 1e-9, (k, err)
+    assert worst > 0.0 or condition == "no_exo"  # rounding differs somewhere: a real check
 
 
 def test_recorder_shortcuts_are_the_numpy_calls_they_replace():
