@@ -163,3 +163,20 @@ def test_finish_control_reports_a_rank_lost_sole_jacobian_and_keeps_nan():
     qfrc[10] = np.nan  # a non-finite torque is passed on (the guards then report it)
     assert kernels.finish_control(tau, qfrc, False, jfeet, 0, ws, *bufs, *args)
     assert np.isnan(ctrl[4]) and np.isfinite(np.delete(ctrl, 4)).all()
+
+
+def test_solve_batch_pivots_and_refuses_a_singular_system():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(3, 6, 6))
+    a[1, 0, 0] = 0.0  # a zero leading pivot: only partial pivoting solves it
+    a[1, 3, :] = a[1, 3, :] * 1e-8  # and a badly scaled row
+    b = rng.normal(size=(3, 6))
+    x = np.zeros((3, 6))
+    assert kernels.solve_batch(a, b, 3, x)
+    for s in range(3):
+        assert np.allclose(a[s] @ x[s], b[s], atol=1e-9)
+        assert np.allclose(x[s], np.linalg.solve(a[s], b[s]), rtol=1e-8)
+    a[2, :, 4] = a[2, :, 1]  # two equal columns
+    a[2, :, 4] -= a[2, :, 1]  # ... now a zero column: exactly singular
+    assert not kernels.solve_batch(a, b, 3, x)
+    assert kernels.solve_batch(a, b, 2, x)  # only the first n systems are read

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from exolift.experiments.biomechanics import muscles as muscles_mod
-from exolift.experiments.trial import engine, human_drive, recorder, scenario
+from exolift.experiments.trial import engine, human_drive, kernels, recorder, scenario
 from exolift.experiments.trial.engine import Trial
 from exolift.experiments.trial.run import run_trial
 from exolift.experiments.trial.spec import TrialSpec
@@ -292,7 +292,7 @@ def test_compiled_human_control_is_the_numpy_one(condition, monkeypatch):
 
 def test_recorder_shortcuts_are_the_numpy_calls_they_replace():
     """The identities the recorder's fast path relies on: ``sqrt(v.dot(v))`` is
-    ``np.linalg.norm``, a batched ``np.linalg.solve`` solves each 6 x 6 system as alone, a
+    ``np.linalg.norm``, the compiled batched solve is ``np.linalg.solve`` of each 6 x 6 system, a
     batched frame product is each contact's, the target lookup is ``Reference.target_at``, and
     the guards' reference error is the one from ``Reference.state_at``."""
     rng = np.random.default_rng(7)
@@ -301,10 +301,12 @@ def test_recorder_shortcuts_are_the_numpy_calls_they_replace():
         assert recorder._norm(v) == float(np.linalg.norm(v))
     jac = rng.normal(size=(7, 6, 47))
     a = np.stack([j[:, :6].T for j in jac])
-    b = rng.normal(size=(7, 6, 1))
-    batch = np.linalg.solve(a, b)[:, :, 0]
+    b = rng.normal(size=(7, 6))
+    x = np.zeros((7, 6))
+    assert kernels.solve_batch(a, b, 7, x)
     for j in range(7):
-        assert np.array_equal(batch[j], np.linalg.solve(jac[j][:, :6].T, b[j, :, 0]))
+        want = np.linalg.solve(jac[j][:, :6].T, b[j])
+        assert np.allclose(x[j], want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
     frames = rng.normal(size=(12, 9))
     f6 = rng.normal(size=(12, 6))
     fw = np.matmul(frames.reshape(12, 3, 3).transpose(0, 2, 1), f6[:, :3, None])[:, :, 0]

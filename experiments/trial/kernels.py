@@ -182,3 +182,44 @@ def finish_control(
         residual[i] = tau[rv0 + i]
         qfrc_applied[rv0 + i] = tau[rv0 + i]
     return True
+
+
+@_jit
+def solve_batch(a, b, n, x):
+    """Solve the ``n`` square systems ``a[s] x[s] = b[s]`` (``a``: (>= n, m, m), ``b``: (>= n,
+    m)) by Gaussian elimination with partial pivoting (LAPACK ``dgesv``'s method) on copies:
+    the solutions into ``x[:n]``. False when a system is singular (an exactly zero pivot)."""
+    m = a.shape[1]
+    lu = np.empty((m, m))
+    y = np.empty(m)
+    for s in range(n):
+        for i in range(m):
+            y[i] = b[s, i]
+            for j in range(m):
+                lu[i, j] = a[s, i, j]
+        for k in range(m):
+            p = k
+            big = abs(lu[k, k])
+            for i in range(k + 1, m):
+                v = abs(lu[i, k])
+                if v > big:
+                    big, p = v, i
+            if big == 0.0 or not big == big:  # singular, or NaN
+                return False
+            if p != k:
+                for j in range(m):
+                    lu[k, j], lu[p, j] = lu[p, j], lu[k, j]
+                y[k], y[p] = y[p], y[k]
+            inv = 1.0 / lu[k, k]
+            for i in range(k + 1, m):
+                f = lu[i, k] * inv
+                if f != 0.0:
+                    for j in range(k + 1, m):
+                        lu[i, j] -= f * lu[k, j]
+                    y[i] -= f * y[k]
+        for i in range(m - 1, -1, -1):
+            acc = y[i]
+            for j in range(i + 1, m):
+                acc -= lu[i, j] * x[s, j]
+            x[s, i] = acc / lu[i, i]
+    return True

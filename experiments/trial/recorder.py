@@ -11,6 +11,7 @@ import math
 import mujoco
 import numpy as np
 
+from exolift.experiments.trial import kernels
 from exolift.experiments.trial.scenario import GRAVITY, MOMENT_JOINTS, Scenario
 from exolift.experiments.trial.schema import FOOT_SIDES, kinematics_columns
 from exolift.sim.motion import PHASES, SAMPLE_HZ
@@ -168,7 +169,8 @@ class Recorder:
         # the wrench systems of a log tick (two hands, the couplings), solved in one batch
         n_sys = 2 + len(self._couplings)
         self._sys_a = np.zeros((n_sys, 6, 6))
-        self._sys_b = np.zeros((n_sys, 6, 1))
+        self._sys_b = np.zeros((n_sys, 6))
+        self._sys_x = np.zeros((n_sys, 6))
 
     def _log_kinematics(self, i: int, held) -> None:
         """The kinematics at the log tick (the state before the step) and the kinetics of
@@ -246,8 +248,8 @@ class Recorder:
         # the held box's load on each hand: its grasp weld's generalised force on the human,
         # as the wrench at the grip point that gives it (the free root makes that unique);
         # the exoskeleton's load on the human through each coupling, the same way. The 6 x 6
-        # systems are solved in one batched np.linalg.solve (LAPACK dgesv on each, as one
-        # call per system would: bitwise the same)
+        # systems are solved in one compiled call (Gaussian elimination with partial
+        # pivoting, kernels.solve_batch)
         jac = s.efc_jacobian()
         jac6, sys_a, sys_b = self._jac6, self._sys_a, self._sys_b
         rv = self._rv
@@ -259,15 +261,19 @@ class Recorder:
                 qf = s.rows_qfrc(r0, r0 + 6, jac)
                 mujoco.mj_jac(m, d, jac6[:3], jac6[3:], site_xpos[s.grip[k]], s.hands[k])
                 sys_a[n_sys] = jac6[:, rv].T
-                sys_b[n_sys, :, 0] = qf[rv]
+                sys_b[n_sys] = qf[rv]
                 n_sys += 1
         for r0, rows, site, body, _ in self._couplings:
             qf = s.rows_qfrc(r0, r0 + rows, jac)
             mujoco.mj_jac(m, d, jac6[:3], jac6[3:], site_xpos[site], body)
             sys_a[n_sys] = jac6[:, rv].T
-            sys_b[n_sys, :, 0] = qf[rv]
+            sys_b[n_sys] = qf[rv]
             n_sys += 1
-        wrench = np.linalg.solve(sys_a[:n_sys], sys_b[:n_sys])[:, :, 0].tolist() if n_sys else []
+        wrench = []
+        if n_sys:
+            if not kernels.solve_batch(sys_a, sys_b, n_sys, self._sys_x):
+                raise np.linalg.LinAlgError("a hand or coupling wrench system is singular")
+            wrench = self._sys_x[:n_sys].tolist()
         j = 0
         for k, (point, hforce, htorque) in enumerate(self._hand_cols):
             p = site_xpos[s.grip[k]].tolist()
