@@ -42,7 +42,10 @@ Tolerances (:data:`DEFAULT_TOLERANCES`, first matching pattern wins; a reference
 ``tolerances`` are tried first): a value passes when ``|now - ref| <= abs + rel * scale``,
 ``scale = |ref|`` (for a time-series statistic: the larger of ``|ref|`` and the series'
 reference peak magnitude, as tests/test_golden.py scales its traces; for the reserve torques
-of the static optimisation: the largest reserve, :data:`GROUP_SCALES`).
+of the static optimisation: the largest reserve, :data:`GROUP_SCALES`). A reference recorded
+with ``--update`` also holds a measured noise floor (:data:`NUDGES_M`, :func:`noise_floor`):
+a value may move up to ``NOISE_FACTOR`` times the largest move that nudging the pelvis by
+1e-12 m gave its key, where that is more than its rule.
 """
 
 from __future__ import annotations
@@ -377,6 +380,126 @@ class Tolerance:
 #: that run) may differ too; 1e-3 would let a few-percent change of a small signal pass.
 REL = 1e-4
 
+#: The measured noise floor (docs/regress.md "Noise floor"). ``--update`` runs the set again
+#: once per nudge of :data:`NUDGES_M`: the pelvis raised by that much at the first step, a
+#: state change far below anything physical but above rounding. For each metric key, the
+#: largest move any nudge gave in any trial, relative to the value's scale
+#: (:func:`scale_for`), is stored in the reference's ``noise.relative``; a value then passes
+#: within ``max(rule, NOISE_FACTOR x relative noise x scale)``. Pooled over the trials
+#: because whether a given trial's trace happens to diverge under one nudge is chance; the
+#: mechanism is the same in all of them.
+#:
+#: Why: the closed loop amplifies last-bit differences through its discrete parts (encoder
+#: counts, Coulomb friction's sign, the watchdog's and the gates' timing). When the human's
+#: drive moved to compiled kernels (issue 15; 2e-11 relative per tick at most) the motor
+#: current's extremes and quantiles moved by up to 279x the 1e-4 rule, and a CPU or a MuJoCo
+#: build with other rounding may do the same. Measured on the velocity-only example's default
+#: set (docs/regress.md): against one nudge's pooled noise the kernels' moves were at most
+#: 5.3x it. The rule alone still holds every value no nudge moves.
+NUDGES_M = (1e-12, -3e-12)
+#: How many times its measured relative noise a value may move.
+NOISE_FACTOR = 8.0
+
+
+class Nudge:
+    """A trial observer that raises the pelvis by ``dz`` metres once, at the first step."""
+
+    def __init__(self, dz: float) -> None:
+        self.dz = float(dz)
+        self.done = False
+
+    def before_step(self, trial) -> None:
+        if not self.done and trial.k == 0:
+            trial.data.qpos[trial.scene.root_qadr + 2] += self.dz
+            self.done = True
+
+
+def noise_floor(
+    nominal: Mapping[str, Mapping], nudged: Sequence[Mapping[str, Mapping]], rules=None
+) -> dict:
+    """The noise floor of ``nominal`` (trial -> key -> value) from the ``nudged`` runs of the
+    same set: ``{"relative": {key: largest |nudged - nominal| / scale over the trials and
+    runs}, "absolute": {key: largest move of a value whose scale is 0}, "unstable":
+    ["trial/key" of values held exactly (strings, classes, counts) that a nudge changed]}``;
+    keys no nudge moved are left out (their noise is 0)."""
+    rules = DEFAULT_TOLERANCES if rules is None else rules
+    rel: dict[str, float] = {}
+    absolute: dict[str, float] = {}
+    unstable: set[str] = set()
+    for run in nudged:
+        for trial, vals in nominal.items():
+            other = run.get(trial, {})
+            for key, v in vals.items():
+                w = other.get(key)
+                if not (_is_num(v) and _is_num(w)):
+                    if v != w or type(v) is not type(w):
+                        unstable.add(f"{trial}/{key}")
+                    continue
+                d = abs(float(w) - float(v))
+                if d == 0.0:
+                    continue
+                if tolerance(trial, key, rules).exact:
+                    unstable.add(f"{trial}/{key}")
+                    continue
+                scale = scale_for(key, float(v), vals)
+                if scale > 0.0:
+                    rel[key] = max(rel.get(key, 0.0), d / scale)
+                else:
+                    absolute[key] = max(absolute.get(key, 0.0), d)
+    return {
+        "relative": dict(sorted(rel.items())),
+        "absolute": dict(sorted(absolute.items())),
+        "unstable": sorted(unstable),
+    }
+
+
+def noise_bound(key: str, scale: float, noise: Mapping | None) -> float:
+    """``NOISE_FACTOR`` x the measured noise of ``key`` at ``scale`` (0 without a floor)."""
+    if not noise:
+        return 0.0
+    r = noise.get("relative", {}).get(key, 0.0)
+    a = noise.get("absolute", {}).get(key, 0.0)
+    return NOISE_FACTOR * max(float(r) * scale, float(a))
+
+
+def noise_summary(noise: Mapping, values: Mapping, rules=None) -> str:
+    """What the nudges moved, in a few lines: how many values their noise puts beyond their
+    rule (those that only the noise floor holds), the worst of those, and the values held
+    exactly that a nudge changed (a check of those may fail on another machine)."""
+    rules = DEFAULT_TOLERANCES if rules is None else rules
+    beyond = []
+    n = 0
+    for trial, vals in values.items():
+        for key, v in vals.items():
+            n += 1
+            if not _is_num(v):
+                continue
+            tol = tolerance(trial, key, rules)
+            if tol.exact:
+                continue
+            scale = scale_for(key, float(v), vals)
+            bound = tol.bound(scale)
+            floor = noise_bound(key, scale, noise) / NOISE_FACTOR
+            if floor > bound:
+                beyond.append((floor / bound if bound else math.inf, f"{trial}/{key}"))
+    nudges = ", ".join(f"{z:g}" for z in NUDGES_M)
+    lines = [
+        f"noise floor (pelvis nudged by {nudges} m): {len(noise['relative'])} metric keys "
+        f"moved; {len(beyond)} of {n} values move beyond their rule (held at "
+        f"{NOISE_FACTOR:g}x their noise)"
+    ]
+    if beyond:
+        ratio, key = max(beyond)
+        lines.append(f"  largest: {key}, its noise {ratio:.3g}x its rule")
+    unstable = noise["unstable"]
+    if unstable:
+        lines.append(
+            f"  {len(unstable)} value(s) held exactly changed when nudged (may differ on "
+            f"another machine): {', '.join(unstable[:6])}" + (" ..." if len(unstable) > 6 else "")
+        )
+    return "\n".join(lines)
+
+
 #: (pattern, tolerance), first match wins; patterns are :mod:`fnmatch` patterns on the
 #: metric key (``ts.tau_cmd_nm.max``) or on ``trial/key``. Strings, booleans and ``None``
 #: are always compared exactly.
@@ -507,15 +630,25 @@ def _is_num(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def compare_value(trial: str, key: str, ref, now, rules, ref_values: Mapping) -> Row:
-    """One value against its reference (see :func:`tolerance`, :func:`scale_for`)."""
+def compare_value(
+    trial: str, key: str, ref, now, rules, ref_values: Mapping, noise: Mapping | None = None
+) -> Row:
+    """One value against its reference (see :func:`tolerance`, :func:`scale_for`); ``noise``:
+    the reference's measured noise floor (:func:`noise_floor`), which widens the bound to
+    :func:`noise_bound` where that is larger."""
     tol = tolerance(trial, key, rules)
     if _is_num(ref) and _is_num(now) and not tol.exact:
         r, n = float(ref), float(now)
-        bound = tol.bound(scale_for(key, r, ref_values))
+        scale = scale_for(key, r, ref_values)
+        bound = tol.bound(scale)
+        text = tol.text()
+        floor = noise_bound(key, scale, noise)
+        if floor > bound:
+            bound = floor
+            text = f"{NOISE_FACTOR:g}x noise"
         delta = n - r
         ok = abs(delta) <= bound
-        return Row(trial, key, ref, now, delta, bound, tol.text(), OK if ok else MOVED)
+        return Row(trial, key, ref, now, delta, bound, text, OK if ok else MOVED)
     if _is_num(ref) and _is_num(now):
         same = float(ref) == float(now)
         delta = float(now) - float(ref)
@@ -530,9 +663,11 @@ def compare(
     now: Mapping[str, Mapping],
     rules: Sequence[tuple[str, Tolerance]] = DEFAULT_TOLERANCES,
     failures: Mapping[str, str] | None = None,
+    noise: Mapping | None = None,
 ) -> list[Row]:
     """Every value of ``reference`` (trial -> key -> value) against ``now``: a row each;
-    keys only in ``now`` are ``new`` (not a regression), a failed trial is one ``FAILED`` row."""
+    keys only in ``now`` are ``new`` (not a regression), a failed trial is one ``FAILED`` row.
+    ``noise``: the reference's measured noise floor (:func:`noise_floor`)."""
     failures = failures or {}
     rows: list[Row] = []
     for trial, ref_vals in reference.items():
@@ -547,7 +682,7 @@ def compare(
             if key not in now_vals:
                 rows.append(Row(trial, key, ref, None, None, None, "-", MISSING))
             else:
-                rows.append(compare_value(trial, key, ref, now_vals[key], rules, ref_vals))
+                rows.append(compare_value(trial, key, ref, now_vals[key], rules, ref_vals, noise))
         for key in sorted(now_vals.keys() - ref_vals.keys()):
             rows.append(Row(trial, key, None, now_vals[key], None, None, "-", NEW))
     return rows
@@ -609,8 +744,9 @@ def _one_thread():
     return threadpool_limits(1)
 
 
-def run_one(trial: dict, opts, spec_settings: dict) -> dict:
-    """Run one trial (in a worker) and return its values or its one-line error.
+def run_one(trial: dict, opts, spec_settings: dict, nudge_m: float = 0.0) -> dict:
+    """Run one trial (in a worker) and return its values or its one-line error; ``nudge_m``:
+    the pelvis raised by that much at the first step (:class:`Nudge`; 0: not at all).
 
     Returns ``{"name", "values", "controller", "wall_s", "error"}``; never raises for a
     failed trial (a trial that fails is a regression, reported as such).
@@ -622,8 +758,9 @@ def run_one(trial: dict, opts, spec_settings: dict) -> dict:
         from exolift.experiments.trial.run import run_trial
 
         spec, topts = trial_inputs(t, opts, spec_settings)
+        observers = (Nudge(nudge_m),) if nudge_m else ()
         with _one_thread():
-            run = run_trial(spec, topts)
+            run = run_trial(spec, topts, observers=observers)
         fault = topts.faults[0] if t.fault is not None else None
         values = trial_values(run, fault)
         from exolift.experiments.trial.outputs import _jsonable
@@ -665,10 +802,11 @@ def run_set(
     *,
     workers: int = DEFAULT_WORKERS,
     progress=None,
+    nudge_m: float = 0.0,
 ) -> SetResult:
     """Run ``trials`` with ``opts`` (:class:`TrialOptions`, default the paper's controller)
     on ``workers`` spawned processes (at most one per trial; 1: in this process);
-    ``progress(fraction)``."""
+    ``progress(fraction)``; ``nudge_m``: see :func:`run_one`."""
     import concurrent.futures as cf
 
     from exolift.experiments.campaign.backends import InProcessBackend, LocalBackend
@@ -690,7 +828,7 @@ def run_set(
     with backend:
         # the longest trials first, so that the workers finish together
         order = sorted(trials, key=lambda t: (t.protocol != "validation", t.name))
-        futs = [backend.submit(run_one, t.as_dict(), opts, settings) for t in order]
+        futs = [backend.submit(run_one, t.as_dict(), opts, settings, nudge_m) for t in order]
         for fut in cf.as_completed(futs):
             out = fut.result()
             done += 1
@@ -737,8 +875,10 @@ def make_reference(
     *,
     reason: str,
     tolerances: Mapping | None = None,
+    noise: Mapping | None = None,
 ) -> dict:
-    """The reference file's content (see docs/regress.md)."""
+    """The reference file's content (see docs/regress.md); ``noise``: the measured noise
+    floor (:func:`noise_floor`), ``None`` when it was not measured."""
     from exolift import __version__
     from exolift.provenance import provenance
 
@@ -753,6 +893,9 @@ def make_reference(
         "controller": {**controller, "parameters": first},
         "tolerances": dict(tolerances or {}),
         "versions": provenance(),
+        "noise": None
+        if noise is None
+        else {"nudges_m": list(NUDGES_M), "factor": NOISE_FACTOR, **noise},
         "values": result.values,
     }
 
@@ -793,6 +936,17 @@ def read_reference(path: str | Path) -> dict:
         raise RegressError(f"reference {path}: trial_set.trials is not a list; record it again")
     ref["trial_set"]["trials"] = [RegressTrial.from_dict(t) for t in trials]
     ref["_rules"] = parse_tolerances(ref.get("tolerances"), str(path))
+    noise = ref.get("noise")
+    valid = isinstance(noise, dict) and all(
+        isinstance(noise.get(k), dict) and all(_is_num(v) for v in noise[k].values())
+        for k in ("relative", "absolute")
+    )
+    if noise is not None and not valid:
+        raise RegressError(
+            f"reference {path}: noise lacks its relative and absolute floors (numbers by "
+            "key); record it again with --update"
+        )
+    ref["_noise"] = noise
     return ref
 
 

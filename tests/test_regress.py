@@ -210,6 +210,65 @@ def test_cli_defaults_match_the_module():
     assert cli.DEFAULT_WORKERS == rg.DEFAULT_WORKERS
 
 
+# -- the measured noise floor ------------------------------------------------------------------
+
+
+def test_noise_floor_pools_the_largest_relative_move_per_key_over_trials_and_runs():
+    nominal = {
+        "a": {"metrics.x": 2.0, "metrics.y": 2.0, "faults.detections": 3, "c": "heavy"},
+        "b": {"metrics.x": 10.0, "metrics.z": 0.0, "metrics.y": 2.0},
+    }
+    runs = [
+        {"a": {**nominal["a"], "metrics.x": 2.5}, "b": {**nominal["b"], "metrics.x": 10.5}},
+        {
+            "a": {**nominal["a"], "faults.detections": 4, "c": "medium"},
+            "b": {**nominal["b"], "metrics.z": 1e-3},
+        },
+    ]
+    noise = rg.noise_floor(nominal, runs)
+    # x: 0.5 / 2 in trial a beats 0.5 / 10 in b; y never moved; z has no scale (|ref| = 0)
+    assert noise["relative"] == {"metrics.x": 0.25}
+    assert noise["absolute"] == {"metrics.z": 1e-3}
+    # values held exactly that a nudge changed are named, not loosened
+    assert noise["unstable"] == ["a/c", "a/faults.detections"]
+
+
+def test_a_value_within_its_noise_floor_passes_and_beyond_it_regresses():
+    key = "ts.motor_current_a.max"
+    ref = {"t": {key: 10.0}}
+    rule = 1e-9 + rg.REL * 10.0  # 1e-3 A
+    noise = {"relative": {key: 0.005}, "absolute": {}}  # nudges moved it by 0.5 % of 10 A
+    floor = rg.NOISE_FACTOR * 0.005 * 10.0
+    inside = rg.compare(ref, {"t": {key: 10.0 + 0.99 * floor}}, noise=noise)
+    outside = rg.compare(ref, {"t": {key: 10.0 - 1.01 * floor}}, noise=noise)
+    assert inside[0].status == rg.OK and "noise" in inside[0].tol
+    assert outside[0].status == rg.MOVED and outside[0].bound == pytest.approx(floor)
+    # without the floor the same move is far beyond the rule; a floor below the rule is no
+    # loosening; an exact value stays exact whatever its noise
+    assert rg.compare(ref, {"t": {key: 10.0 + 0.99 * floor}})[0].status == rg.MOVED
+    low = {"relative": {key: rg.REL / 100}, "absolute": {}}
+    small = rg.compare(ref, {"t": {key: 10.0 + 2 * rule}}, noise=low)
+    assert small[0].status == rg.MOVED and small[0].bound == pytest.approx(rule)
+    exact = {"t": {"faults.detections": 2}}
+    loud = {"relative": {"faults.detections": 10.0}, "absolute": {}}
+    assert rg.compare(exact, {"t": {"faults.detections": 3}}, noise=loud)[0].status == rg.MOVED
+
+
+def test_the_nudge_raises_the_pelvis_once_at_the_first_step():
+    from types import SimpleNamespace
+
+    qpos = np.zeros(10)
+    trial = SimpleNamespace(
+        k=0, data=SimpleNamespace(qpos=qpos), scene=SimpleNamespace(root_qadr=3)
+    )
+    nudge = rg.Nudge(1e-12)
+    nudge.before_step(trial)
+    nudge.before_step(trial)  # the same step again (a hook called twice): no second nudge
+    trial.k = 1
+    nudge.before_step(trial)
+    assert qpos[5] == 1e-12 and np.count_nonzero(qpos) == 1
+
+
 # -- the reference file -----------------------------------------------------------------------
 
 
@@ -274,6 +333,19 @@ def test_unchanged_controller_passes(quick_reference, capsys, monkeypatch):
     assert rc == 0, out
     assert "regress: ok:" in out and "REGRESSED" not in out
     assert json.loads(quick_reference.read_text())["reason"] == "test"
+
+
+def test_the_reference_holds_a_noise_floor_that_sees_the_loops_amplification(quick_reference):
+    """The nudged runs move values: nudges of 1e-12 m, yet the motor current's extremes move
+    by a percent (the loop amplifies them, through its discrete parts), while the law's own
+    command stays within its 1e-4 rule."""
+    ref = rg.read_reference(quick_reference)
+    noise = ref["_noise"]
+    assert noise["nudges_m"] == list(rg.NUDGES_M) and noise["factor"] == rg.NOISE_FACTOR
+    (values,) = ref["values"].values()
+    assert set(noise["relative"]) <= set(values) and noise["relative"]
+    assert noise["relative"]["ts.motor_current_a.max"] > 1e6 * max(map(abs, rg.NUDGES_M))
+    assert noise["relative"].get("ts.tau_cmd_nm.max", 0.0) < rg.REL
 
 
 def test_a_gain_changed_by_10_percent_fails_naming_the_metrics(

@@ -101,6 +101,13 @@ def _options(args):
     return opts, config.spec
 
 
+def ref_rules(tolerances):
+    """A reference's own tolerance rules, then the defaults (as a check applies them)."""
+    from exolift.experiments import regress as rg
+
+    return rg.parse_tolerances(tolerances or None, "the reference") + rg.DEFAULT_TOLERANCES
+
+
 def _trials(args):
     from exolift.experiments import regress as rg
 
@@ -138,6 +145,27 @@ def _run(args) -> int:
     label = f"regress ({len(trials)} trials, {min(args.workers, len(trials))} workers)"
     with Progress(label, total=max(1, len(trials))) as bar:
         res = rg.run_set(trials, opts, spec_settings, workers=args.workers, progress=bar.update)
+    noise = None
+    if args.update and not res.failures:
+        # the noise floor: the same set again with the pelvis nudged at the first step
+        runs = []
+        for dz in rg.NUDGES_M:
+            with Progress(f"{label}, nudged {dz:g} m", total=max(1, len(trials))) as bar:
+                nudged = rg.run_set(
+                    trials, opts, spec_settings, workers=args.workers, progress=bar.update,
+                    nudge_m=dz,
+                )  # fmt: skip
+            if nudged.failures:
+                name, err = next(iter(nudged.failures.items()))
+                print(
+                    f"regress: trial {name} failed when nudged by {dz:g} m ({err}); the "
+                    f"reference {path} was not written",
+                    file=sys.stderr,
+                )
+                return 1
+            runs.append(nudged.values)
+            res.wall_s += nudged.wall_s
+        noise = rg.noise_floor(res.values, runs, ref_rules((old or {}).get("tolerances")))
     record = rg.controller_record(
         opts, controller=getattr(opts, "controller", None), config=args.config
     )
@@ -146,7 +174,11 @@ def _run(args) -> int:
     comparable = old is not None and list(old["trial_set"]["trials"]) == list(trials)
     if comparable:
         rows = rg.compare(
-            old["values"], res.values, old["_rules"] + rg.DEFAULT_TOLERANCES, res.failures
+            old["values"],
+            res.values,
+            old["_rules"] + rg.DEFAULT_TOLERANCES,
+            res.failures,
+            noise=old["_noise"],
         )
     elif res.failures:
         rows = [
@@ -178,10 +210,13 @@ def _run(args) -> int:
             )
             return 1
         tolerances = (old or {}).get("tolerances") or {}
-        ref = rg.make_reference(set_name, trials, res, record, reason=reason, tolerances=tolerances)
+        ref = rg.make_reference(
+            set_name, trials, res, record, reason=reason, tolerances=tolerances, noise=noise
+        )
         rg.write_reference(path, ref)
         moved = f", {len(bad)} values moved beyond tolerance vs the old one" if comparable else ""
         print(f"regress: wrote {path} ({n_values} values, {where}{moved}); reason: {reason}")
+        print(rg.noise_summary(noise, res.values, ref_rules(tolerances)))
         return 0
     made = old.get("created", "?")
     if bad:

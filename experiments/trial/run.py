@@ -30,12 +30,17 @@ from exolift.provenance import provenance
 from exolift.sim.human import muscle_names
 
 
-def run_trial(spec: TrialSpec, opts: TrialOptions | None = None, *, progress=None) -> dict:
-    """Run a trial; returns a dict with ``summary``, ``timeseries`` (columns) and ``result``."""
+def run_trial(
+    spec: TrialSpec, opts: TrialOptions | None = None, *, progress=None, observers=()
+) -> dict:
+    """Run a trial; returns a dict with ``summary``, ``timeseries`` (columns) and ``result``.
+
+    ``observers``: objects with :class:`Trial`'s hooks, added to the trial (not to the
+    calibration lifts)."""
     opts = opts or TrialOptions()
     wall0 = time.perf_counter()
     ctl, calib = make_drive(spec, opts)
-    trial = Trial(spec, None)
+    trial = Trial(spec, None, observers=observers)
     perception = None
     if isinstance(ctl, ExoController):
         if spec.condition == "adaptive":
