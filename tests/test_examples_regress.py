@@ -48,6 +48,10 @@ def test_reference_names_its_controller_holds_the_default_set_and_a_reason(spec)
     assert list(ref["values"]) == [t.name for t in rg.default_trials()]
     assert all(len(v) > 100 for v in ref["values"].values())  # every trial ran and was kept
     assert ref["tolerances"] == {}
+    # a measured noise floor (docs/regress.md "Noise floor"), nothing held exactly unstable
+    noise = ref["_noise"]
+    assert noise["nudges_m"] == list(rg.NUDGES_M) and noise["factor"] == rg.NOISE_FACTOR
+    assert noise["relative"] and noise["unstable"] == []
     reason = ref["reason"]
     assert isinstance(reason, str) and reason.strip() and spec in reason
 
