@@ -5,14 +5,37 @@ throughput targets: <= 5 min and <= 8 min on 2 workers, a 1 -> 2 worker speed-up
 each on 1 and on ``workers`` local workers, in a temporary folder that is removed afterwards.
 Trials, analysis and report are all included: the figure is what a user waits for. At the
 defaults this takes about an hour of wall time on 2 cores, so it is not part of the default
-``exolift bench``; ``subjects`` makes a smaller one (the figures then say so).
+``exolift bench``; ``subjects`` makes a smaller one (the figures then say so). Each run has its
+own empty calibration cache (:func:`_own_cache`): both worker counts start cold.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import tempfile
 import time
 from pathlib import Path
+
+
+@contextlib.contextmanager
+def _own_cache(folder: Path):
+    """``EXOLIFT_CACHE_DIR`` set to ``folder`` (new, empty) for the run and its spawned workers,
+    then put back: every run starts cold, as a user's first campaign does. (With the default
+    cache, the first run of a pair would fill it with the subjects' calibration lifts and the
+    second would read them back, and the 1 -> 2 worker ratio would count that as speed-up.)"""
+    from exolift.cache import CACHE_ENV
+
+    folder.mkdir(parents=True)
+    before = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(folder)
+    try:
+        yield folder
+    finally:
+        if before is None:
+            os.environ.pop(CACHE_ENV, None)
+        else:
+            os.environ[CACHE_ENV] = before
 
 
 def _one(protocol, subjects, workers, perception, root, backend_cls, trial_fn) -> dict:
@@ -20,10 +43,11 @@ def _one(protocol, subjects, workers, perception, root, backend_cls, trial_fn) -
 
     design = CampaignDesign(protocol=protocol, subjects=subjects, perception=perception)
     out = root / f"{protocol}-{workers}w"
-    t0 = time.perf_counter()
-    with backend_cls(workers) as backend:
-        outcome = run_campaign(out, design, backend, progress=False, trial_fn=trial_fn)
-    wall = time.perf_counter() - t0
+    with _own_cache(root / f"cache-{protocol}-{workers}w"):
+        t0 = time.perf_counter()
+        with backend_cls(workers) as backend:
+            outcome = run_campaign(out, design, backend, progress=False, trial_fn=trial_fn)
+        wall = time.perf_counter() - t0
     return {
         "trials": outcome.total,
         "failed": outcome.failed,

@@ -599,6 +599,32 @@ def test_local_workers_run_one_thread_each_and_honour_their_slot():
     assert a[2] == a2[2] != b[2]  # slot 0 is one process, slot 1 another
 
 
+def test_campaign_benchmark_gives_each_run_its_own_empty_cache(tmp_path, monkeypatch):
+    """Both runs of a pair start cold: a cache the first run filled would make the second
+    faster for a reason that is not its workers."""
+    import os
+
+    from exolift.benchmarks import bench_campaign
+    from exolift.cache import CACHE_ENV
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "user"))
+    seen = []
+    for name in ("a", "b"):
+        with bench_campaign._own_cache(tmp_path / "runs" / name) as folder:
+            assert os.environ[CACHE_ENV] == str(folder) and not any(folder.iterdir())
+            (folder / "entry").write_text("filled by the run")
+            seen.append(folder)
+    assert seen[0] != seen[1]
+    assert os.environ[CACHE_ENV] == str(tmp_path / "user")  # put back
+    monkeypatch.delenv(CACHE_ENV)
+    with bench_campaign._own_cache(tmp_path / "runs" / "c"):
+        pass
+    assert CACHE_ENV not in os.environ
+    with pytest.raises(FileExistsError):  # never a folder that holds something already
+        with bench_campaign._own_cache(seen[0]):
+            pass
+
+
 @pytest.mark.slow  # four fake campaigns with their analyses: ~75 s
 def test_campaign_benchmark_runs_both_campaigns_whole_on_1_and_n_workers():
     from exolift.benchmarks import bench_campaign

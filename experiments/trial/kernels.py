@@ -9,13 +9,16 @@ do the same arithmetic in one compiled call each, on the drive's preallocated bu
 - :func:`followers_rhs` / :func:`followers_solve`: the followers' right-hand sides for
   ``mj_solveM`` and, after it, their soft-constraint forces and accelerations;
 - :func:`finish_control`: the ground wrench over the planted soles, the joint actuators'
-  controls within their limits, the root's residual.
+  controls within their limits, the root's residual;
+- :func:`solve_batch`: the recorder's hand and coupling wrench systems (6 x 6 each).
 
 Elementwise operations are done in the same order as the numpy code they replace (bitwise the
 same); the dot products and the Cholesky solves sum in index order, which differs from BLAS's
 blocked order in the last bits (``tests/test_kernels.py`` checks them against numpy and LAPACK
-to 1e-12 relative). No fast-math: IEEE arithmetic, the same on every machine. Compiled once
-and cached on disk (numba's ``cache=True``, beside this file or in ``NUMBA_CACHE_DIR``).
+on random systems, ``tests/test_speed_exact.py`` the drive against its numpy path from the same
+state at every tick of a lift: 2e-11 relative at most). No fast-math: IEEE arithmetic, the
+same on every machine. Compiled once and cached on disk (numba's ``cache=True``, beside this
+file or in ``NUMBA_CACHE_DIR``).
 """
 
 from __future__ import annotations
