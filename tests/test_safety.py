@@ -47,6 +47,34 @@ def test_nominal_trial_trips_no_monitor():
     assert len(limits) == len({f["cause"] for f in limits})
 
 
+@pytest.mark.slow  # one brisk validation round: ~40 s
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,  # the detections, not an error on the way
+    reason="known defect (docs/controllers.md, Safety): at a brisk pace the accelerometer's "
+    "tilt carries the body's linear accelerations and imu_bias fires in nominal trials",
+)
+def test_nominal_brisk_round_trips_no_monitor():
+    """The golden trials' brisk validation round (50 bpm, 1.6 m/s walking, static, mean
+    subject) should trip no monitor, as the default pace does (test above). It trips imu_bias
+    in 34 episodes; strict: the test fails once the check is fixed, so that this mark goes."""
+    from exolift.experiments.trial.run import run_trial
+    from exolift.experiments.trial.spec import TrialSpec
+    from exolift.sim.anthropometry import Subject
+    from exolift.sim.motion import MotionParams
+
+    spec = TrialSpec(
+        protocol="validation",
+        condition="static",
+        subject=Subject(height_m=1.76, mass_kg=72.0, id="golden"),
+        seed=7,
+        motion=MotionParams(rounds=1, bpm=50.0, walk_speed_m_s=1.6, lead_in_s=0.5),
+    )
+    run = run_trial(spec)
+    detections = [f for f in run["summary"]["faults"] if f["kind"] == "detection"]
+    assert not detections, (len(detections), detections[0])
+
+
 def test_prescribed_drive_goes_through_the_safety_layer():
     from exolift.experiments.trial.options import TrialOptions
     from exolift.experiments.trial.run import run_trial
