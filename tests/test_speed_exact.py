@@ -16,6 +16,7 @@ import functools
 import mujoco
 import numpy as np
 import pytest
+from scipy.linalg.lapack import dposv
 
 from exolift.experiments.biomechanics import muscles as muscles_mod
 from exolift.experiments.trial import engine, human_drive, kernels, recorder, scenario
@@ -160,16 +161,29 @@ def _numpy_control(h, k, held, log_now):
     mujoco.mj_inverseSkip(m, d, human_drive._SKIP_STAGE, 0)
     d.nisland = 0
     tau = d.qfrc_inverse.copy()
+    rv = slice(s.root_vadr, s.root_vadr + 6)
     if not h.guide_all[k]:
-        h.ground_wrench(tau)  # the numpy form of the ground wrench
+        _numpy_ground_wrench(h, tau, rv)
     tj = tau[jv]
     tj[h._l5_j] += passive
     tj = np.clip(tj, -s.reserve_lim, s.reserve_lim)
     d.ctrl[s.reserve] = tj
-    res = tau[h._rv].copy()
-    d.qfrc_applied[h._rv] = res
+    res = tau[rv].copy()
+    d.qfrc_applied[rv] = res
     h.residual[:] = res
     return (res, float(np.sqrt(np.mean(e[6:] ** 2)))) if log_now else None
+
+
+def _numpy_ground_wrench(h, tau, rv):
+    """The root's wrench onto the planted soles (weighted least norm, LAPACK dposv)."""
+    s = h.scene
+    h.sole_jacobians()
+    jac = h._jfeet
+    a = jac[:, rv].T * h._wscale  # 6 x 12, full row rank
+    _, y, info = dposv(a @ a.T, tau[rv])
+    assert info == 0
+    w = (a.T @ y) * h._wscale
+    tau[s.human_v] -= jac[:, s.human_v].T @ w
 
 
 def _numpy_followers(h, a_full, held):
@@ -201,7 +215,7 @@ def _numpy_followers(h, a_full, held):
     a_mat = jo @ minv_jt.T
     a_mat.flat[:: nr + 1] += d.efc_R[:nr]
     b = d.efc_aref[:nr] - jac[:, s.human_v] @ a_full[s.human_v] - jo @ minv_tau
-    _, f, info = human_drive._dposv(a_mat, b, overwrite_a=1, overwrite_b=1)
+    _, f, info = dposv(a_mat, b, overwrite_a=1, overwrite_b=1)
     assert info == 0
     a_full[other] = minv_tau + minv_jt.T @ f
 

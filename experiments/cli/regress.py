@@ -101,13 +101,6 @@ def _options(args):
     return opts, config.spec
 
 
-def ref_rules(tolerances):
-    """A reference's own tolerance rules, then the defaults (as a check applies them)."""
-    from exolift.experiments import regress as rg
-
-    return rg.parse_tolerances(tolerances or None, "the reference") + rg.DEFAULT_TOLERANCES
-
-
 def _trials(args):
     from exolift.experiments import regress as rg
 
@@ -142,6 +135,8 @@ def _run(args) -> int:
         old = rg.read_reference(path)
         rg.check_same_set(old, trials, path)
 
+    # the reference's own tolerance rules first, then the defaults (an --update keeps them)
+    rules = (old["_rules"] if old is not None else ()) + rg.DEFAULT_TOLERANCES
     label = f"regress ({len(trials)} trials, {min(args.workers, len(trials))} workers)"
     with Progress(label, total=max(1, len(trials))) as bar:
         res = rg.run_set(trials, opts, spec_settings, workers=args.workers, progress=bar.update)
@@ -165,7 +160,7 @@ def _run(args) -> int:
                 return 1
             runs.append(nudged.values)
             res.wall_s += nudged.wall_s
-        noise = rg.noise_floor(res.values, runs, ref_rules((old or {}).get("tolerances")))
+        noise = rg.noise_floor(res.values, runs, rules)
     record = rg.controller_record(
         opts, controller=getattr(opts, "controller", None), config=args.config
     )
@@ -176,7 +171,7 @@ def _run(args) -> int:
         rows = rg.compare(
             old["values"],
             res.values,
-            old["_rules"] + rg.DEFAULT_TOLERANCES,
+            rules,
             res.failures,
             noise=old["_noise"],
         )
@@ -216,7 +211,7 @@ def _run(args) -> int:
         rg.write_reference(path, ref)
         moved = f", {len(bad)} values moved beyond tolerance vs the old one" if comparable else ""
         print(f"regress: wrote {path} ({n_values} values, {where}{moved}); reason: {reason}")
-        print(rg.noise_summary(noise, res.values, ref_rules(tolerances)))
+        print(rg.noise_summary(noise, res.values, rules))
         return 0
     made = old.get("created", "?")
     if bad:

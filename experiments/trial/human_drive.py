@@ -15,7 +15,7 @@ static optimisation then distributes over the muscles).
 
 The free root (pelvis) has no actuator; the inverse-dynamics force it would need is the
 *residual*: applied in full while walking and turning, and only what the planted feet cannot
-take over (:meth:`HumanDrive.ground_wrench`) while standing and lifting.
+take over (:meth:`HumanDrive.sole_jacobians`) while standing and lifting.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import math
 
 import mujoco
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
 
 from exolift.errors import DivergenceError
 from exolift.experiments.trial import kernels
@@ -139,12 +138,9 @@ class HumanDrive:
         self._followers: dict = {}
         self._wscale = np.tile(np.r_[np.ones(3), np.full(3, SOLE_MOMENT_ARM_M)], 2)
         self._e = np.empty(6 + len(scene.j_vadr))
-        self._rv = slice(scene.root_vadr, scene.root_vadr + 6)
         self._rquat = slice(scene.root_qadr + 3, scene.root_qadr + 7)
         self._nv = int(m.nv)
-        # the addresses: slices (views) for the numpy code, int64 arrays for the kernels
-        self._hv = _index(scene.human_v)
-        self._jv = _index(scene.j_vadr)
+        # the addresses: int64 arrays for the kernels (and the joints' qpos as a view)
         self._jq = _index(scene.j_qadr)
         self._hv_i = np.ascontiguousarray(scene.human_v, dtype=np.int64)
         self._jv_i = np.ascontiguousarray(scene.j_vadr, dtype=np.int64)
@@ -242,7 +238,7 @@ class HumanDrive:
         mujoco.mj_inverseSkip(m, d, _SKIP_STAGE, 0)
         d.nisland = 0
         # feet planted: the ground, not the residual, supplies the wrench the pelvis needs;
-        # the legs transmit it (least-norm split over both soles, see ground_wrench); the
+        # the legs transmit it (least-norm split over both soles, see sole_jacobians); the
         # joint actuators supply what the applied passive lumbar force does not
         # (qfrc_applied = -passive on the flexion dof: extension is negative there)
         planted = not self._guide[k]
@@ -269,38 +265,22 @@ class HumanDrive:
         return float(math.sqrt(np.add.reduce(e) / e.size))
 
     def sole_jacobians(self) -> None:
-        """The two soles' site Jacobians (translation, rotation) into the 12 x nv buffer."""
+        """The two soles' site Jacobians (translation, rotation) into the 12 x nv buffer, for
+        the ground wrench (:func:`.kernels.finish_control`).
+
+        With both soles on the floor, the wrench the pelvis would need (the inverse dynamics'
+        root rows) is supplied by the ground at the soles: sole wrenches ``W`` with
+        ``J_root^T W = r`` (weighted least norm), and ``J_joints^T W`` taken off the joint
+        torques, so the legs carry it to the floor. What remains on the root is the residual
+        that is reported (numerically ~0 here; a wrench the feet cannot give shows as tipping
+        or slipping, not as a residual). A sole moment costs as much as the force that gives
+        it at SOLE_MOMENT_ARM_M, so roll and pitch balance come mostly from shifting load
+        between the feet and along them (forces), not from moments a foot cannot hold."""
         s = self.scene
         m, d = s.model, s.data
         jac = self._jfeet
         for k, site in enumerate(s.soles):
             mujoco.mj_jacSite(m, d, jac[6 * k : 6 * k + 3], jac[6 * k + 3 : 6 * k + 6], site)
-
-    def ground_wrench(self, tau: np.ndarray) -> None:
-        """Move the root residual onto the planted feet as a ground reaction (in place).
-
-        With both soles on the floor, the wrench the pelvis would need (``tau``'s root rows) is
-        supplied by the ground at the soles: find sole wrenches ``W`` with ``J_root^T W = r``
-        (least norm) and take ``J_joints^T W`` off the joint torques, so the legs carry it to
-        the floor. What remains on the root is the residual that is reported (numerically ~0
-        here; a wrench the feet cannot give shows as tipping or slipping, not as a residual).
-        A sole moment costs as much as the force that gives it at SOLE_MOMENT_ARM_M, so roll
-        and pitch balance come mostly from shifting load between the feet and along them
-        (forces), not from moments a foot cannot hold.
-
-        :meth:`control` does this inside :func:`.kernels.finish_control`; this is the same
-        arithmetic in numpy (LAPACK ``dposv``), for reading and for the tests.
-        """
-        d = self.scene.data
-        self.sole_jacobians()
-        jac = self._jfeet
-        rv, hv = self._rv, self._hv
-        a = jac[:, rv].T * self._wscale  # 6 x 12, full row rank
-        _, y, info = _dposv(a @ a.T, tau[rv])
-        if info != 0:
-            raise DivergenceError(f"t={d.time:.3f} s: the soles' Jacobian lost its rank")
-        w = (a.T @ y) * self._wscale  # least-norm solution
-        tau[hv] -= jac[:, hv].T @ w
 
     # -- the followers ----------------------------------------------------------------------
     def constrained(self, held: str | None) -> tuple[np.ndarray, np.ndarray]:
