@@ -462,6 +462,13 @@ def noise_bound(key: str, scale: float, noise: Mapping | None) -> float:
     return NOISE_FACTOR * max(float(r) * scale, float(a))
 
 
+def _bounds(tol: Tolerance, key: str, ref, ref_values: Mapping, noise) -> tuple[float, float]:
+    """A numeric value's bound under its rule ``tol`` and under its noise floor
+    (:func:`noise_bound`), both at its :func:`scale_for`."""
+    scale = scale_for(key, float(ref), ref_values)
+    return tol.bound(scale), noise_bound(key, scale, noise)
+
+
 def noise_summary(noise: Mapping, values: Mapping, rules=None) -> str:
     """What the nudges moved, in a few lines: how many values their noise puts beyond their
     rule (those that only the noise floor holds), the worst of those, and the values held
@@ -477,9 +484,8 @@ def noise_summary(noise: Mapping, values: Mapping, rules=None) -> str:
             tol = tolerance(trial, key, rules)
             if tol.exact:
                 continue
-            scale = scale_for(key, float(v), vals)
-            bound = tol.bound(scale)
-            floor = noise_bound(key, scale, noise) / NOISE_FACTOR
+            bound, floor = _bounds(tol, key, v, vals, noise)
+            floor /= NOISE_FACTOR
             if floor > bound:
                 beyond.append((floor / bound if bound else math.inf, f"{trial}/{key}"))
     nudges = ", ".join(f"{z:g}" for z in NUDGES_M)
@@ -639,10 +645,8 @@ def compare_value(
     tol = tolerance(trial, key, rules)
     if _is_num(ref) and _is_num(now) and not tol.exact:
         r, n = float(ref), float(now)
-        scale = scale_for(key, r, ref_values)
-        bound = tol.bound(scale)
+        bound, floor = _bounds(tol, key, r, ref_values, noise)
         text = tol.text()
-        floor = noise_bound(key, scale, noise)
         if floor > bound:
             bound = floor
             text = f"{NOISE_FACTOR:g}x noise"
