@@ -6,36 +6,16 @@ each on 1 and on ``workers`` local workers, in a temporary folder that is remove
 Trials, analysis and report are all included: the figure is what a user waits for. At the
 defaults this takes about an hour of wall time on 2 cores, so it is not part of the default
 ``exolift bench``; ``subjects`` makes a smaller one (the figures then say so). Each run has its
-own empty calibration cache (:func:`_own_cache`): both worker counts start cold.
+own empty calibration cache (:func:`benchmarks.common.own_cache`): both worker counts start cold.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
 import tempfile
 import time
 from pathlib import Path
 
-
-@contextlib.contextmanager
-def _own_cache(folder: Path):
-    """``EXOLIFT_CACHE_DIR`` set to ``folder`` (new, empty) for the run and its spawned workers,
-    then put back: every run starts cold, as a user's first campaign does. (With the default
-    cache, the first run of a pair would fill it with the subjects' calibration lifts and the
-    second would read them back, and the 1 -> 2 worker ratio would count that as speed-up.)"""
-    from exolift.cache import CACHE_ENV
-
-    folder.mkdir(parents=True)
-    before = os.environ.get(CACHE_ENV)
-    os.environ[CACHE_ENV] = str(folder)
-    try:
-        yield folder
-    finally:
-        if before is None:
-            os.environ.pop(CACHE_ENV, None)
-        else:
-            os.environ[CACHE_ENV] = before
+from exolift.benchmarks.common import own_cache
 
 
 def _one(protocol, subjects, workers, perception, root, backend_cls, trial_fn) -> dict:
@@ -43,7 +23,7 @@ def _one(protocol, subjects, workers, perception, root, backend_cls, trial_fn) -
 
     design = CampaignDesign(protocol=protocol, subjects=subjects, perception=perception)
     out = root / f"{protocol}-{workers}w"
-    with _own_cache(root / f"cache-{protocol}-{workers}w"):
+    with own_cache(root / f"cache-{protocol}-{workers}w"):
         t0 = time.perf_counter()
         with backend_cls(workers) as backend:
             outcome = run_campaign(out, design, backend, progress=False, trial_fn=trial_fn)

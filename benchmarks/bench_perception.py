@@ -5,12 +5,15 @@ renders the hip cameras at the pipeline's resolution, and times each stage over 
 (median ms); the classifier runs once per lift in the pipeline, timed here per crop.
 
 The pipeline's per-frame savings (issue 15 item 5, :data:`perception.pipeline.SPEEDUPS`) are
-timed beside the stages they replace: ``detect_compiled_ms`` (the traced, frozen detector),
-``render_tof_lazy_ms`` (noise drawn, depth rendered, the in-place ToF model), ``tof_noise_ms``
+timed beside the stages they replace: ``render_rgb_fast_ms`` (tendons hidden),
+``detect_compiled_ms`` (the traced, frozen detector), ``render_tof_lazy_ms`` (noise drawn,
+depth rendered with tendons hidden, the in-place ToF model), ``tof_noise_ms``
 (the noise draw alone: the cost of a frame whose depth is not rendered), ``frustum_test_ms``;
 ``frame_fast_ms`` is a frame with a detection on the fast path (RGB + compiled detector +
 ToF + select), ``frame_fast_no_detection_ms`` one without (no depth), and
-``frame_skipped_ms`` one whose frustum holds no box.
+``frame_skipped_ms`` one whose frustum holds no box. These are of one state; the frames of a
+whole trial, as the pipeline times them, are in the trial benchmark
+(:func:`benchmarks.bench_trial.validation_run`).
 """
 
 from __future__ import annotations
@@ -70,12 +73,15 @@ def run(frames: int = 30, threads: int = 1) -> dict:
         fast = CompiledDetector(det)
         out["detect_compiled_ms"] = _median_ms(lambda: fast(rgb), frames)
 
-        def lazy_tof():
-            s.draw_tof_noise()
-            return s.tof_frame(data)
+        with HipSensors(model, seed=0, hide_tendons=True) as st:  # the pipeline's renders
 
-        out["render_tof_lazy_ms"] = _median_ms(lazy_tof, frames)
-        out["tof_noise_ms"] = _median_ms(s.draw_tof_noise, frames)
+            def lazy_tof():
+                st.draw_tof_noise()
+                return st.tof_frame(data)
+
+            out["render_rgb_fast_ms"] = _median_ms(lambda: st.render_rgb(data), frames)
+            out["render_tof_lazy_ms"] = _median_ms(lazy_tof, frames)
+            out["tof_noise_ms"] = _median_ms(st.draw_tof_noise, frames)
         with VisionPipeline(model, seed=0) as vp:
             out["frustum_test_ms"] = _median_ms(lambda: vp.boxes_in_view(data), frames)
             out["boxes_in_view"] = vp.boxes_in_view(data)
@@ -95,7 +101,7 @@ def run(frames: int = 30, threads: int = 1) -> dict:
         out["classify_cnn_ms"] = _median_ms(lambda: cls_cnn.predict(crop[None], g), frames)
     per_frame = out["render_rgb_ms"] + out["render_tof_ms"] + out["detect_ms"] + out["select_ms"]
     out["frame_ms"] = per_frame
-    fast = out["render_rgb_ms"] + out["detect_compiled_ms"] + out["select_ms"]
+    fast = out["render_rgb_fast_ms"] + out["detect_compiled_ms"] + out["select_ms"]
     out["frame_fast_ms"] = fast + out["frustum_test_ms"] + out["render_tof_lazy_ms"]
     out["frame_fast_no_detection_ms"] = fast + out["frustum_test_ms"] + out["tof_noise_ms"]
     out["frame_skipped_ms"] = out["frustum_test_ms"] + out["tof_noise_ms"]

@@ -15,9 +15,12 @@ against raw ``mj_step``, interleaved in one process (``human_rate`` in the JSON)
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
+
+from exolift.benchmarks.common import own_cache
 
 
 def _raw_rate(model, physics, snapshot, trial_data, steps: int) -> float:
@@ -173,10 +176,8 @@ def multirate_rate(*, pairs: int = 3, duration_s: float = 8.0, chunk_s: float = 
 
 
 def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3) -> dict:
-    import os
     import tempfile
 
-    from exolift.cache import CACHE_ENV
     from exolift.experiments.trial import scenario
     from exolift.experiments.trial.calibration import calibration_peaks
     from exolift.experiments.trial.drives import ControllerDrive, make_drive
@@ -194,31 +195,23 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3)
         motion=MotionParams(cycles=cycles, duration_s=duration_s),
     )
     opts = TrialOptions()
-    with tempfile.TemporaryDirectory(prefix="exolift-bench-cache-") as folder:
+    with tempfile.TemporaryDirectory(prefix="exolift-bench-") as tmp, own_cache(Path(tmp) / "c"):
         # the set-up cold (the calibration lifts run: a subject's first trial) whatever the
         # user's cache holds, then warm (read back from the on-disk cache, exolift.cache)
-        old = os.environ.get(CACHE_ENV)
-        os.environ[CACHE_ENV] = folder
-        try:
-            calibration_peaks.cache_clear()
-            t0 = time.perf_counter()
-            ctl, calib = make_drive(spec, opts)
-            trial = Trial(spec, ControllerDrive(ctl))
-            trial.start()
-            setup_s = time.perf_counter() - t0
-            # as in a new process: the compiled scene and reference motion not memoised either
-            calibration_peaks.cache_clear()
-            scenario._MODELS.clear()
-            scenario._REFERENCES.clear()
-            tw = time.perf_counter()
-            ctl_w, _ = make_drive(spec, opts)
-            Trial(spec, ControllerDrive(ctl_w)).start()
-            setup_warm_s = time.perf_counter() - tw
-        finally:
-            if old is None:
-                os.environ.pop(CACHE_ENV, None)
-            else:
-                os.environ[CACHE_ENV] = old
+        calibration_peaks.cache_clear()
+        t0 = time.perf_counter()
+        ctl, calib = make_drive(spec, opts)
+        trial = Trial(spec, ControllerDrive(ctl))
+        trial.start()
+        setup_s = time.perf_counter() - t0
+        # as in a new process: the compiled scene and reference motion not memoised either
+        calibration_peaks.cache_clear()
+        scenario._MODELS.clear()
+        scenario._REFERENCES.clear()
+        tw = time.perf_counter()
+        ctl_w, _ = make_drive(spec, opts)
+        Trial(spec, ControllerDrive(ctl_w)).start()
+        setup_warm_s = time.perf_counter() - tw
     snapshot = None
     t1 = time.perf_counter()
     while not trial.done:
@@ -275,7 +268,64 @@ def run(*, duration_s: float = 30.0, raw_steps: int = 3000, rate_pairs: int = 3)
         "finite": bool(np.isfinite(d.qpos).all()),
         "human_rate": human_rate(pairs=rate_pairs) if rate_pairs else None,
         "multirate": multirate_rate(pairs=rate_pairs) if rate_pairs else None,
+        "validation_vision": validation_run() if rate_pairs else None,
     }
+
+
+def validation_run(*, perception: str = "vision") -> dict:
+    """A whole validation trial with vision (the mean subject, adaptive assistance): its
+    real-time factor, imports excepted (set-up, loop and analysis, the calibration cache
+    cold), and the pipeline's own wall time per frame as it runs in the trial (median over
+    all frames taken, and by kind: skipped by the frustum test, rendered and detected,
+    rendered and classified; ``perception.pipeline.VisionPipeline.frame_wall_s``)."""
+    import tempfile
+
+    from exolift.experiments.trial import run as trial_run
+    from exolift.experiments.trial.calibration import calibration_peaks
+    from exolift.experiments.trial.drives import ControllerDrive, make_drive
+    from exolift.experiments.trial.engine import Trial
+    from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.spec import TrialSpec
+
+    spec = TrialSpec(protocol="validation", condition="adaptive")
+    opts = TrialOptions(perception=perception)
+    with tempfile.TemporaryDirectory(prefix="exolift-bench-") as tmp, own_cache(Path(tmp) / "c"):
+        calibration_peaks.cache_clear()
+        t0 = time.perf_counter()
+        ctl, calib = make_drive(spec, opts)
+        trial = Trial(spec, None)
+        vision = trial_run._perception(trial.model, opts, spec.seed)
+        trial.drive = ControllerDrive(ctl, vision)
+        t1 = time.perf_counter()
+        with vision:
+            result = trial.run()
+        t2 = time.perf_counter()
+        run = trial_run.analyse(result, opts, calib=calib, perception=vision, wall0=t0)
+        t3 = time.perf_counter()
+    sim_s = float(result.log["time_s"][-1])
+    pipe = getattr(vision, "vision", vision)  # (fused: the vision pipeline inside)
+    wall = np.asarray(pipe.frame_wall_s) * 1e3
+    kinds = np.asarray(pipe.frame_kinds)
+    out = {
+        "perception": perception,
+        "sim_duration_s": sim_s,
+        "setup_s": t1 - t0,
+        "loop_s": t2 - t1,
+        "analysis_s": t3 - t2,
+        "realtime_factor_total": sim_s / (t3 - t0),
+        "realtime_factor_loop": sim_s / (t2 - t1),
+        "perception_s": float(wall.sum() / 1e3),
+        "perception_share_of_loop": float(wall.sum() / 1e3 / (t2 - t1)),
+        "frames": int(wall.size),
+        "frame_ms_median": float(np.median(wall)),
+        "frame_ms_mean": float(wall.mean()),
+        "lifts_right_before_onset": run["summary"]["perception"]["accuracy"],
+    }
+    for kind in ("skipped", "rendered", "classified"):
+        sel = wall[kinds == kind]
+        out[f"frames_{kind}"] = int(sel.size)
+        out[f"frame_{kind}_ms_median"] = float(np.median(sel)) if sel.size else None
+    return out
 
 
 if __name__ == "__main__":

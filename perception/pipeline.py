@@ -28,6 +28,7 @@ taken again at once. Jitter and dropouts are drawn from a generator seeded with 
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import mujoco
@@ -143,6 +144,9 @@ class _Perception:
         self.decisions: list[dict] = []
         self.frames_processed = 0
         self.frames_dropped = 0
+        #: wall-clock seconds of each processed frame (render, detect, select, classify and
+        #: decide; not deterministic, so kept out of the summary: ``exolift bench`` reads it)
+        self.frame_wall_s: list[float] = []
         self.last_frame: dict | None = None
         self._t0: float | None = None
         self._k = 0
@@ -288,7 +292,9 @@ class _Perception:
             self.frames_dropped += 1
             return
         self.frames_processed += 1
+        wall0 = time.perf_counter()
         result = self._process(t_s, data, target_box)
+        self.frame_wall_s.append(time.perf_counter() - wall0)
         if result is None:
             self._armed = True
             return
@@ -544,6 +550,10 @@ class VisionPipeline(_Perception):
         self.speedups = frozenset(speedups)
         self.frames_skipped = 0
         self.frames_depth = 0
+        #: per processed frame, aligned with ``frame_wall_s``: "skipped" (frustum test only),
+        #: "rendered" (RGB + detection, depth if a detection reached the threshold) or
+        #: "classified" (also the crop's 2x render and the classifier)
+        self.frame_kinds: list[str] = []
         self._compiled: tuple | None = None
         self.sensors = HipSensors(
             model,
@@ -577,6 +587,7 @@ class VisionPipeline(_Perception):
 
         from exolift.perception.classifier import crops_to_input, geom_features
 
+        self.frame_kinds[-1] = "classified"  # (called from _process, after its frame's entry)
         f = self.sensors.rgb_focal_px
         w, h = self.sensors.rgb_size
         hi = self.sensors.render_rgb(data, (w * self.crop_scale, h * self.crop_scale))
@@ -698,6 +709,7 @@ class VisionPipeline(_Perception):
 
     def _process(self, t_s, data, target_box):
         rgb, depth, boxes, scores, dist, cut = self.sense(data)
+        self.frame_kinds.append("skipped" if rgb is None else "rendered")
         sel = select(
             boxes,
             scores,

@@ -604,24 +604,24 @@ def test_campaign_benchmark_gives_each_run_its_own_empty_cache(tmp_path, monkeyp
     faster for a reason that is not its workers."""
     import os
 
-    from exolift.benchmarks import bench_campaign
+    from exolift.benchmarks.common import own_cache
     from exolift.cache import CACHE_ENV
 
     monkeypatch.setenv(CACHE_ENV, str(tmp_path / "user"))
     seen = []
     for name in ("a", "b"):
-        with bench_campaign._own_cache(tmp_path / "runs" / name) as folder:
+        with own_cache(tmp_path / "runs" / name) as folder:
             assert os.environ[CACHE_ENV] == str(folder) and not any(folder.iterdir())
             (folder / "entry").write_text("filled by the run")
             seen.append(folder)
     assert seen[0] != seen[1]
     assert os.environ[CACHE_ENV] == str(tmp_path / "user")  # put back
     monkeypatch.delenv(CACHE_ENV)
-    with bench_campaign._own_cache(tmp_path / "runs" / "c"):
+    with own_cache(tmp_path / "runs" / "c"):
         pass
     assert CACHE_ENV not in os.environ
     with pytest.raises(FileExistsError):  # never a folder that holds something already
-        with bench_campaign._own_cache(seen[0]):
+        with own_cache(seen[0]):
             pass
 
 

@@ -238,6 +238,14 @@ def test_recorded_thirty_seconds_decide_alike_and_as_in_the_closed_loop():
     assert got == want
     assert new.frames_skipped > 0 and new.frames_depth < new.frames_processed
     assert old.frames_skipped == 0 and old.frames_depth == old.frames_processed
+    # the per-frame timing (what exolift bench reports): one entry per processed frame, and
+    # the kinds count what the frames did; a skipped frame costs a small part of a rendered one
+    for p in (old, new):
+        assert len(p.frame_wall_s) == len(p.frame_kinds) == p.frames_processed
+        assert p.frame_kinds.count("skipped") == p.frames_skipped
+        assert p.frame_kinds.count("classified") > 0
+    kinds, wall = np.array(new.frame_kinds), np.array(new.frame_wall_s)
+    assert np.median(wall[kinds == "skipped"]) < 0.25 * np.median(wall[kinds == "rendered"])
 
 
 def record(out: str, seed: int = 0, seconds: float = 30.0) -> None:

@@ -39,7 +39,12 @@
     <light name="sun" directional="true" pos="0 0 6" dir="-0.3 0.2 -1" diffuse="0.7 0.7 0.7"
            specular="0.2 0.2 0.2" castshadow="true"/>
     <light name="fill" pos="3 -3 4" dir="-0.5 0.5 -0.7" diffuse="0.25 0.25 0.25" castshadow="false"/>
-    <geom name="floor" type="plane" size="12 12 0.05" material="floor_checker" condim="3"
+    <!-- size[2] of a plane is its render grid's spacing only (MuJoCo XML reference, geom/size:
+         "the spacing between the grid subdivisions of the plane for rendering purposes"; no
+         effect on contacts). At 5 cm the 24 m floor was ~230 k quads and half of every frame
+         of the hip cameras on llvmpipe; at 0.5 m the camera frames differ in 1 of 10^4 pixels
+         by one grey level and the ToF depth by 1e-5 m (benchmarks/README.md, perception). -->
+    <geom name="floor" type="plane" size="12 12 0.5" material="floor_checker" condim="3"
           friction="1.0 0.02 0.002" contype="1" conaffinity="3" group="0"/>
   </worldbody>
 </mujoco>

@@ -195,8 +195,8 @@ def write_video(
         size: ``(width, height)`` px, even, up to 1280x960.
         inset: show the hip camera inset (only scenes with the exoskeleton have one).
         detections: the inset's boxes: one of :data:`DETECTION_MODES`.
-        render_quality: ``"fast"`` (default: no shadows or reflections, a coarser floor grid and
-            capsule tessellation, about 4x the frame rate on the CPU) or ``"full"`` (the scene's
+        render_quality: ``"fast"`` (default: no shadows or reflections, a coarser capsule
+            tessellation) or ``"full"`` (the scene's
             own settings with shadows).
         encode_quality: imageio's ffmpeg quality, 0-10 (libx264, yuv420p).
 
@@ -240,10 +240,8 @@ def _load_model(payload: dict):
 
     model = mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": payload["model"]})
     if payload.get("render_quality", "fast") == "fast":
-        # llvmpipe is vertex-bound on this scene: the floor's render grid (size[2] of a plane,
-        # 5 cm here: ~230 k quads) and the capsules' tessellation dominate a frame.
-        planes = model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
-        model.geom_size[planes, 2] = np.maximum(model.geom_size[planes, 2], 0.5)
+        # llvmpipe is vertex-bound on this scene: after the floor's render grid (coarse in
+        # the scene itself, assets/scene/scene.xml) the capsules' tessellation dominates
         model.vis.quality.numslices = min(model.vis.quality.numslices, 12)
         model.vis.quality.numstacks = min(model.vis.quality.numstacks, 6)
     return model
