@@ -185,13 +185,17 @@ class Reference:
         c, cd, cdd = self.coords_at(t)
         return coords_to_state(c, cd, cdd)
 
+    @staticmethod
+    def _sample(t: float, n: int) -> int:
+        """The sample nearest ``t`` of ``n`` (clamped; called every physics step, so plain
+        ``min``/``max``: ``np.clip`` of a scalar costs ~15 us)."""
+        return min(max(round(t * SAMPLE_HZ), 0), n - 1)
+
     def phase_at(self, t: float) -> int:
-        i = int(np.clip(round(t * SAMPLE_HZ), 0, len(self.phases) - 1))
-        return int(self.phases[i])
+        return int(self.phases[self._sample(t, len(self.phases))])
 
     def target_at(self, t: float) -> str | None:
-        i = int(np.clip(round(t * SAMPLE_HZ), 0, len(self.targets) - 1))
-        return self.targets[i]
+        return self.targets[self._sample(t, len(self.targets))]
 
 
 def coords_to_state(c: np.ndarray, cd: np.ndarray, cdd: np.ndarray):
@@ -218,7 +222,8 @@ def coords_to_state(c: np.ndarray, cd: np.ndarray, cdd: np.ndarray):
 
 def minimum_jerk(u: np.ndarray | float) -> np.ndarray | float:
     """The minimum-jerk blend 10u^3 - 15u^4 + 6u^5 on [0, 1] (clipped outside)."""
-    u = np.clip(u, 0.0, 1.0)
+    # (a float: plain min/max, the per-step case; np.clip of a scalar costs ~15 us)
+    u = min(max(u, 0.0), 1.0) if isinstance(u, float) else np.clip(u, 0.0, 1.0)
     return u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
 
 

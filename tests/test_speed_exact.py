@@ -24,7 +24,7 @@ from exolift.experiments.trial.engine import Trial
 from exolift.experiments.trial.run import run_trial
 from exolift.experiments.trial.spec import TrialSpec
 from exolift.sim.human import muscle_names
-from exolift.sim.motion import MotionParams, coords_to_state
+from exolift.sim.motion import SAMPLE_HZ, MotionParams, coords_to_state, minimum_jerk
 
 SHORT = MotionParams(cycles=1, duration_s=8.0)
 
@@ -329,9 +329,21 @@ def test_recorder_shortcuts_are_the_numpy_calls_they_replace():
     spec = TrialSpec(protocol="baseline", condition="no_exo", payload_kg=15.0, motion=SHORT)
     trial = Trial(spec)
     trial.start(preroll_s=0.0)
-    rec = trial.recorder
-    for t in np.linspace(-0.1, trial.reference.duration_s + 0.1, 997):
-        assert rec._target_at(float(t)) == trial.reference.target_at(float(t))
+    ref = trial.reference
+    # the reference's per-step sample lookup (plain min/max) against np.clip's, at and
+    # beyond both ends and on the half-samples where round() breaks ties to even
+    times = np.concatenate(
+        [np.linspace(-0.1, ref.duration_s + 0.1, 997), (np.arange(40) + 0.5) / SAMPLE_HZ]
+    )
+    for t in times:
+        i = int(np.clip(round(float(t) * SAMPLE_HZ), 0, len(ref.targets) - 1))
+        assert ref.target_at(float(t)) == ref.targets[i]
+        assert ref.phase_at(float(t)) == int(ref.phases[i])
+    # the minimum-jerk blend of a float (min/max) is the array path's (np.clip), bitwise
+    u = np.concatenate([rng.uniform(-0.5, 1.5, 200), [0.0, 1.0, -0.0, np.nan]])
+    blend = minimum_jerk(u)
+    for k, x in enumerate(u.tolist()):
+        assert np.array_equal(minimum_jerk(x), blend[k], equal_nan=True)
     # the guards' reference error: the spline alone, as state_at's joint coordinates
     d = trial.data
     for t in np.linspace(-0.1, trial.reference.duration_s + 0.1, 61):

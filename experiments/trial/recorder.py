@@ -14,7 +14,7 @@ import numpy as np
 from exolift.experiments.trial import kernels
 from exolift.experiments.trial.scenario import GRAVITY, MOMENT_JOINTS, Scenario
 from exolift.experiments.trial.schema import FOOT_SIDES, kinematics_columns
-from exolift.sim.motion import PHASES, SAMPLE_HZ
+from exolift.sim.motion import PHASES
 
 #: The trial's own log columns (the drive's columns follow, see :meth:`Recorder.log_tick`).
 LOG_COLUMNS = (
@@ -296,7 +296,7 @@ class Recorder:
                 ctorque[a][i] = w[3 + a]
         box = (
             held
-            or self._target_at(float(log["time_s"][i]))
+            or s.reference.target_at(float(log["time_s"][i]))
             or (s.placements[0].name if s.placements else None)
         )
         if box in s.box_qadr:
@@ -306,11 +306,6 @@ class Recorder:
             yaw, pitch, roll = euler_zyx(q[b + 3 : b + 7])
             log["box_yaw_rad"][i], log["box_pitch_rad"][i] = yaw, pitch
             log["box_roll_rad"][i] = roll
-
-    def _target_at(self, t: float):
-        """``Reference.target_at(t)`` (the same sample index), without np.clip's wrapper."""
-        targets = self.scene.reference.targets
-        return targets[min(max(round(t * SAMPLE_HZ), 0), len(targets) - 1)]
 
     @property
     def full(self) -> bool:
