@@ -152,3 +152,35 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "exolift: error:" in err and "perception dataset" in err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("train_crops", "test_crops", "frames", "words"),
+    [
+        (5, 0, 4, ("test split has no classifier crops", "--n-test N")),
+        (0, 5, 4, ("training split has no classifier crops", "--n-train N")),
+        (5, 5, 0, ("no training frames for the detector", "--detector-from")),
+    ],
+)
+def test_cli_train_refuses_data_it_cannot_train_on_before_training(
+    tmp_path, capsys, monkeypatch, train_crops, test_crops, frames, words
+):
+    """A split without what training needs is refused in one line, exit 2, before any epoch
+    (an empty test split used to fail after the detector's epochs, losing them)."""
+    from exolift.experiments.cli import main
+    from exolift.perception import train as tr
+
+    def split(crops, rgb):
+        return {"crops": np.zeros((crops, 128, 128, 3), np.uint8), "rgb": np.zeros((rgb, 4, 4, 3))}
+
+    monkeypatch.setattr(
+        tr, "load_data", lambda _: (split(train_crops, frames), split(test_crops, 1))
+    )
+    monkeypatch.setattr(tr, "train_detector", lambda *a, **k: pytest.fail("training started"))
+    monkeypatch.setattr(tr, "train_classifiers", lambda *a, **k: pytest.fail("training started"))
+    out = tmp_path / "w"
+    assert main(["perception", "train", "--data", str(tmp_path / "d"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and str(tmp_path / "d") in err
+    assert all(w in err for w in words), err
+    assert not out.exists()

@@ -316,6 +316,23 @@ def _run_train(args) -> int:
     torch.manual_seed(args.seed)
     train, test = tr.load_data(args.data)
     n = len(train["rgb"])
+    # what training needs, checked before it starts (the payload heads are scored on the test
+    # split's crops only after the detector's epochs: an empty split used to fail there)
+    data = " ".join(str(d) for d in args.data)
+    for split, have, fix in (
+        ("training", len(train["crops"]), "--n-train N or --n-train-close N"),
+        ("test", len(test["crops"]), "--n-test N or --n-test-close N (e.g. 50)"),
+    ):
+        if not have:
+            raise PerceptionCliError(
+                f"--data {data}: the {split} split has no classifier crops; render them with "
+                f"`exolift perception dataset {fix}` or add a folder that has them"
+            )
+    if not n and args.detector_from is None:
+        raise PerceptionCliError(
+            f"--data {data}: no training frames for the detector; render some with "
+            "`exolift perception dataset --n-train N` or keep a trained one with --detector-from"
+        )
     kept = None
     if args.detector_from is not None:
         src = Path(args.detector_from)
