@@ -44,6 +44,7 @@ from exolift.sim.boxes import payload_class
 
 __all__ = [
     "CLASSIFIER_HEADS",
+    "DEFAULT_HEAD",
     "SPEEDUPS",
     "DETECTOR_HEADS",
     "ConfusionPerception",
@@ -66,6 +67,13 @@ COUNTING_HEAD = "counting"
 #: N(mass, sd), sd fitted on the validation residuals (``counting.json``), already calibrated:
 #: temperature 1).
 CLASSIFIER_HEADS = ("cnn", "attention", COUNTING_HEAD)
+#: The default head: the counting model. In closed-loop validation trials (vision, three
+#: rounds, the default scene's boxes) on subjects and seeds not used in development (cohort
+#: seed 23 subjects 4 and 8, cohort seed 29 subject 2; trial seeds 31-33) it was right (the
+#: lifted box, the right class before onset) in 26 of 27 lifts, the cnn head in 13 of 27
+#: (docs/perception.md, "Choosing the heads in the loop"); the paper's two heads stay as
+#: baselines.
+DEFAULT_HEAD = COUNTING_HEAD
 #: Detector heads of :class:`VisionPipeline` -> weights file: the shipped one and the one
 #: retrained on domain-randomised frames (docs/perception.md, "Detector head retrained ...").
 DETECTOR_HEADS = {"shipped": DETECTOR_WEIGHTS, "dr": "detector_head_dr.pt"}
@@ -430,11 +438,11 @@ class VisionPipeline(_Perception):
         rate_hz, latency_s, jitter_s, dropout_prob, seed: the timing model (module docstring).
         weights: folder of trained weights (default: the shipped ``assets/perception``).
         rgb_size: RGB resolution for detection, px.
-        head: payload classifier head, ``"cnn"`` (default: the better one on the validation
-            split in metrics.json), ``"attention"`` (the paper's better one) or
-            ``"counting"`` (the item-density model, :class:`perception.counting.CountingModel`:
-            same crop and geometry, its probabilities already calibrated, temperature 1; the
-            abstain rule is unchanged).
+        head: payload classifier head, ``"counting"`` (:data:`DEFAULT_HEAD`: the item-density
+            model, :class:`perception.counting.CountingModel`: same crop and geometry, its
+            probabilities already calibrated, temperature 1; the abstain rule is unchanged),
+            ``"cnn"`` (the better paper head on the validation split in metrics.json) or
+            ``"attention"`` (the paper's better one).
         detector: detector head, ``"shipped"`` (default, ``detector_head.pt``) or ``"dr"``
             (retrained on domain-randomised frames, ``detector_head_dr.pt``).
         threshold: detector confidence threshold.
@@ -469,7 +477,7 @@ class VisionPipeline(_Perception):
         seed: int | None = 0,
         weights: str | Path | None = None,
         rgb_size: tuple[int, int] = DEFAULT_RGB_SIZE,
-        head: str = "cnn",
+        head: str = DEFAULT_HEAD,
         detector: str = "shipped",
         threshold: float = CONFIDENCE_THRESHOLD,
         tof: ToFModel | None = None,
@@ -525,7 +533,7 @@ class VisionPipeline(_Perception):
                 self.counter, self.classifier = CountingModel(folder), None
             else:
                 self.classifier = _load_classifier(folder, head)
-        else:  # the defaults: exactly as before the head choice
+        else:  # a paper head with the shipped detector: exactly as before the head choice
             self.detector, self.classifier = load_models(folder, head=head)
         self.head = head
         self.detector_head = detector

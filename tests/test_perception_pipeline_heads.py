@@ -1,9 +1,10 @@
 """The vision pipeline's head choices (issue 13): classifier ``cnn | attention | counting`` and
 detector ``shipped | dr``, validated at the door; ``counting`` routes the crop to
-:class:`perception.counting.CountingModel`; the defaults stay as they were."""
+:class:`perception.counting.CountingModel` (the default); ``cnn`` loads as before."""
 
 from __future__ import annotations
 
+import inspect
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -23,10 +24,12 @@ from tests.test_perception_models import _box_ahead_rig  # noqa: E402
 
 
 # -- options at the door ----------------------------------------------------------------------
-def test_option_defaults_are_the_shipped_heads():
+def test_option_defaults_are_the_counting_head_and_the_shipped_detector():
     opts = TrialOptions()
-    assert opts.perception_head == "cnn"
+    assert opts.perception_head == pp.DEFAULT_HEAD == "counting"
     assert opts.perception_detector == "shipped"
+    sig = inspect.signature(pp.VisionPipeline)
+    assert sig.parameters["head"].default == opts.perception_head  # one default for both
 
 
 @pytest.mark.parametrize(
@@ -167,9 +170,10 @@ def test_counting_routes_the_crop_to_the_counting_model(monkeypatch):
     assert d["head"] == "counting" and d["detector"] == "shipped"
 
 
-def test_default_heads_load_as_before(monkeypatch):
-    """No head arguments: load_models(folder, head='cnn') with the shipped detector, the
-    fitted temperature of calibration.json, no counting model."""
+def test_the_cnn_head_loads_as_before_the_head_choice(monkeypatch):
+    """head='cnn' (the default before the counting model): load_models(folder, head='cnn')
+    with the shipped detector, the fitted temperature of calibration.json, no counting
+    model."""
     from exolift.perception.calibration import load_temperature
 
     seen = []
@@ -182,7 +186,7 @@ def test_default_heads_load_as_before(monkeypatch):
     monkeypatch.setattr(pp, "load_models", spy)
     monkeypatch.setattr(pp, "_load_detector", lambda *a: pytest.fail("not the default path"))
     model, data = _box_ahead_rig()
-    with pp.VisionPipeline(model, latency_s=0.0, seed=0) as p:
+    with pp.VisionPipeline(model, latency_s=0.0, seed=0, head="cnn") as p:
         for k in range(3):
             p.update(k * 0.01, data, target_box="box_h", box_released=False)
     assert seen == [(pp.default_weights_dir(), {"head": "cnn"})]

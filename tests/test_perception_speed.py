@@ -26,6 +26,9 @@ import pytest  # noqa: E402
 from exolift.perception.sensors import TOF_SIZE, HipSensors, ToFModel  # noqa: E402
 
 STATES = Path(__file__).with_name("perception_speed_states.npz")
+#: the head the states' decisions were recorded with (the default then; the replay is about
+#: the per-frame savings, which leave every head's decisions alone)
+HEAD = "cnn"
 
 
 # ------------------------------------------------------------------------------ ToF model
@@ -187,8 +190,8 @@ def _lockstep(model, rec, rows: int):
     data = mujoco.MjData(model)
     seed = int(rec["seed"])
     with (
-        VisionPipeline(model, latency_s=0.1, seed=seed, speedups=()) as old,
-        VisionPipeline(model, latency_s=0.1, seed=seed) as new,
+        VisionPipeline(model, latency_s=0.1, seed=seed, speedups=(), head=HEAD) as old,
+        VisionPipeline(model, latency_s=0.1, seed=seed, head=HEAD) as new,
     ):
         for i in range(rows):
             set_state(model, data, rec["qpos"][i])
@@ -278,7 +281,7 @@ def record(out: str, seed: int = 0, seconds: float = 30.0) -> None:
     pp.VisionPipeline.__init__, pp.VisionPipeline.update = spy_init, spy
     try:
         spec = TrialSpec(protocol="validation", condition="adaptive", seed=seed)
-        run_trial(spec, TrialOptions(perception="vision"))
+        run_trial(spec, TrialOptions(perception="vision", perception_head=HEAD))
     finally:
         pp.VisionPipeline.__init__, pp.VisionPipeline.update = init, update
     p, pseed = made[0]

@@ -42,7 +42,7 @@ def add_parser(sub) -> None:
         "--perception-head",
         choices=("cnn", "attention", "counting"),
         default=None,
-        help="classifier head of the vision pipeline (vision, fused; default cnn, or "
+        help="classifier head of the vision pipeline (vision, fused; default counting, or "
         "[perception] head)",
     )
     p.add_argument(

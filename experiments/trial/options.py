@@ -13,7 +13,7 @@ from exolift.controllers.faults import FaultSpec, parse_faults
 from exolift.controllers.law import _LAW_RULES, LawParams
 from exolift.errors import ExoliftError
 from exolift.experiments.trial.spec import _SPEC_RULES, TrialError, TrialInputError, TrialSpec
-from exolift.perception.pipeline import CLASSIFIER_HEADS, DETECTOR_HEADS
+from exolift.perception.pipeline import CLASSIFIER_HEADS, DEFAULT_HEAD, DETECTOR_HEADS
 from exolift.sim.motion import _MOTION_RULES, MotionParams
 from exolift.validate import boolean, check_fields, choice, number, shown, string_list
 from exolift.vocabulary import ABLATIONS, PERCEPTION_MODES
@@ -41,8 +41,9 @@ class TrialOptions:
     perception_jitter_s: float = 0.0
     perception_dropout: float = 0.0
     #: payload classifier head of the vision pipeline (``[perception] head``; ``vision`` and
-    #: ``fused``): cnn, attention or counting (:data:`perception.pipeline.CLASSIFIER_HEADS`)
-    perception_head: str = "cnn"
+    #: ``fused``): counting (:data:`perception.pipeline.DEFAULT_HEAD`), cnn or attention
+    #: (:data:`perception.pipeline.CLASSIFIER_HEADS`)
+    perception_head: str = DEFAULT_HEAD
     #: detector head of the vision pipeline (``[perception] detector``): shipped or dr
     perception_detector: str = "shipped"
     confusion_matrix: tuple = DEFAULT_CONFUSION
