@@ -386,9 +386,13 @@ APPROACH_MIN_M = 0.05
 by no more than ``APPROACH_STEP_NOISE_M`` upwards in any one frame."""
 APPROACH_STEP_NOISE_M = 0.03
 FINAL_DEPTH_M = 1.5
-"""Once a selected box is nearer than this after the latch, the decision is final (no
-re-decision until the box is put down): re-decisions happen between the 2 m latch and 1.5 m
-(about 0.5 s of walking), before the subject is at the box."""
+"""Once the latched box is nearer than this, the decision is final (no re-decision until the
+box is put down): the subject is at it. Another box selected after the latch may still be
+decided on (at any depth, once it is latched itself: nearer than 2 m, uncut, on a sustained
+approach). The rule used to look at whichever box was selected, so a target the detector
+found late (tracked from 1.76 m on) was under 1.5 m before its approach counted as sustained,
+and the decision on the neighbour latched while the target was missed stood: 6 of 54 lifts
+of a validation campaign (docs/perception.md)."""
 TRACK_IOU = 0.2
 """A detection continues the track when its IoU with the track's last box is at least this."""
 TRACK_MISSES = 3
@@ -746,8 +750,8 @@ class VisionPipeline(_Perception):
             return HOLD
         tr = self._follow(t_s, boxes, sel, dist, cut)
         lt = self._latched_track
-        if lt is not None and tr is not None and tr["depths"][-1] < FINAL_DEPTH_M:
-            self._final = True  # at the box: no re-decision until it is put down
+        if tr is not None and tr is lt and tr["depths"][-1] < FINAL_DEPTH_M:
+            self._final = True  # at the latched box: no re-decision until it is put down
             return HOLD
         if tr is None:
             return None if lt is None else HOLD

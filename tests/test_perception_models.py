@@ -184,3 +184,71 @@ def test_cli_train_refuses_data_it_cannot_train_on_before_training(
     assert "\n" not in err and str(tmp_path / "d") in err
     assert all(w in err for w in words), err
     assert not out.exists()
+
+
+# image boxes of three scripted detections: left of the image, centre, right (320 x 180)
+_SCRIPTED = {
+    "A": [10.0, 60.0, 70.0, 110.0],
+    "B": [130.0, 60.0, 190.0, 110.0],
+    "C": [250.0, 60.0, 310.0, 110.0],
+}
+
+
+def _scripted_pipeline(monkeypatch, frames):
+    """A VisionPipeline whose frames are scripted: ``frames`` is a list of {name: depth_m}
+    (the detections of that frame at full confidence), classification a fixed, sure class
+    per box (A light, B heavy, C medium); returns the decisions (seen box, class, frame)."""
+    model, data = _box_ahead_rig()
+    classes = {"A": 0, "B": 2, "C": 1}
+    with VisionPipeline(model, latency_s=0.0, seed=0, head="cnn") as p:
+        script = iter(frames)
+
+        def sense(_data):
+            f = next(script)
+            boxes = np.array([_SCRIPTED[n] for n in f]).reshape(-1, 4)
+            dist = np.array(list(f.values()), dtype=float)
+            return (
+                np.zeros((180, 320, 3), np.uint8),
+                None,
+                boxes,
+                np.ones(len(f)),
+                dist,
+                np.zeros(len(f), bool),
+            )
+
+        def name_of(box):
+            return next(n for n, b in _SCRIPTED.items() if np.allclose(b, box))
+
+        def classify(_data, box, _d):
+            p.frame_kinds[-1] = "classified"
+            return np.eye(3)[classes[name_of(box)]], None
+
+        monkeypatch.setattr(p, "sense", sense)
+        monkeypatch.setattr(p, "_classify", classify)
+        monkeypatch.setattr(p, "_match", lambda _data, box: name_of(box))
+        for k in range(len(frames)):
+            p.update(0.1 * k, data, target_box=None, box_released=False)
+    return [(d["seen_box"], d["predicted_class"], round(d["frame_t_s"], 1)) for d in p.decisions]
+
+
+def test_a_box_found_late_is_decided_on_even_when_it_is_near_already(monkeypatch):
+    """A latched (a neighbour, while the target went undetected), then lost; the target B is
+    found at 1.76 m and tracked to 1.47 m: once its approach is sustained (4 frames), it is
+    decided on, although it is nearer than FINAL_DEPTH_M by then (the rule used to look at
+    the selected box's depth and kept A's decision: 6 of 54 lifts of a campaign)."""
+    from exolift.perception.pipeline import FINAL_DEPTH_M
+
+    approach_a = [{"A": d} for d in (2.4, 2.3, 2.2, 2.1, 1.96)]
+    target_b = [{"B": d} for d in (1.76, 1.66, 1.57, 1.47, 1.38, 1.3)]
+    assert target_b[3]["B"] < FINAL_DEPTH_M
+    got = _scripted_pipeline(monkeypatch, approach_a + target_b)
+    assert got == [("A", 0, 0.4), ("B", 2, 0.8)]
+
+
+def test_the_decision_is_final_once_the_latched_box_is_near(monkeypatch):
+    """B latched at 1.96 m and followed to 1.4 m: final. A neighbour C then approached (B
+    lost from view at the box) is not decided on."""
+    target_b = [{"B": d} for d in (2.3, 2.2, 2.1, 1.96, 1.8, 1.6, 1.4)]
+    neighbour_c = [{"C": d} for d in (1.9, 1.8, 1.7, 1.6, 1.5)]
+    got = _scripted_pipeline(monkeypatch, target_b + neighbour_c)
+    assert got == [("B", 2, 0.3)]
