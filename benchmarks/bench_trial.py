@@ -280,11 +280,9 @@ def validation_run(*, perception: str = "vision") -> dict:
     rendered and classified; ``perception.pipeline.VisionPipeline.frame_wall_s``)."""
     import tempfile
 
-    from exolift.experiments.trial import run as trial_run
     from exolift.experiments.trial.calibration import calibration_peaks
-    from exolift.experiments.trial.drives import ControllerDrive, make_drive
-    from exolift.experiments.trial.engine import Trial
     from exolift.experiments.trial.options import TrialOptions
+    from exolift.experiments.trial.run import analyse, prepare_trial
     from exolift.experiments.trial.spec import TrialSpec
 
     spec = TrialSpec(protocol="validation", condition="adaptive")
@@ -292,15 +290,12 @@ def validation_run(*, perception: str = "vision") -> dict:
     with tempfile.TemporaryDirectory(prefix="exolift-bench-") as tmp, own_cache(Path(tmp) / "c"):
         calibration_peaks.cache_clear()
         t0 = time.perf_counter()
-        ctl, calib = make_drive(spec, opts)
-        trial = Trial(spec, None)
-        vision = trial_run._perception(trial.model, opts, spec.seed)
-        trial.drive = ControllerDrive(ctl, vision)
+        trial, vision, calib = prepare_trial(spec, opts)
         t1 = time.perf_counter()
         with vision:
             result = trial.run()
         t2 = time.perf_counter()
-        run = trial_run.analyse(result, opts, calib=calib, perception=vision, wall0=t0)
+        run = analyse(result, opts, calib=calib, perception=vision, wall0=t0)
         t3 = time.perf_counter()
     sim_s = float(result.log["time_s"][-1])
     pipe = getattr(vision, "vision", vision)  # (fused: the vision pipeline inside)

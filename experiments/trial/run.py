@@ -39,6 +39,22 @@ def run_trial(
     calibration lifts)."""
     opts = opts or TrialOptions()
     wall0 = time.perf_counter()
+    trial, perception, calib = prepare_trial(spec, opts, observers=observers)
+    if perception is not None:
+        with perception:
+            result = trial.run(progress=progress)
+    else:
+        result = trial.run(progress=progress)
+    run = analyse(result, opts, calib=calib, perception=perception, wall0=wall0)
+    check_summary(run["summary"])
+    check_timeseries(run["timeseries"])
+    return run
+
+
+def prepare_trial(spec: TrialSpec, opts: TrialOptions, *, observers=()):
+    """The trial of :func:`run_trial` with its drive, before it runs: ``(trial, perception,
+    calib)``; ``perception`` (None unless an adaptive trial with the controller) is to be
+    opened around ``trial.run()``."""
     ctl, calib = make_drive(spec, opts)
     trial = Trial(spec, None, observers=observers)
     perception = None
@@ -52,15 +68,7 @@ def run_trial(
         drive = None
     if drive is not None:
         trial.drive = drive
-    if perception is not None:
-        with perception:
-            result = trial.run(progress=progress)
-    else:
-        result = trial.run(progress=progress)
-    run = analyse(result, opts, calib=calib, perception=perception, wall0=wall0)
-    check_summary(run["summary"])
-    check_timeseries(run["timeseries"])
-    return run
+    return trial, perception, calib
 
 
 def _perception(model, opts: TrialOptions, seed: int):
