@@ -389,11 +389,13 @@ class CountingModel:
         self.sigma_rel = float(meta.get("sigma_rel", 0.0))
         self.backbone = load_backbone(upto="s16").eval()
 
-    def predict(self, crops: np.ndarray, geom: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """``(mass_kg (N,), class probabilities (N, 3))`` of uint8 128 px crops."""
+    def predict(self, crops: np.ndarray, geom: torch.Tensor, *, features: bool = False):
+        """``(mass_kg (N,), class probabilities (N, 3))`` of uint8 128 px crops, and with
+        ``features`` the backbone's ``(s8, s16)`` taps as a third item (for the opacity gate)."""
         s8, s16 = crop_features(self.backbone, crops)
         mass = _predict(self.head, s8, s16, geom)
-        return mass, class_probabilities(mass, self.sigma_kg, self.sigma_rel)
+        prob = class_probabilities(mass, self.sigma_kg, self.sigma_rel)
+        return (mass, prob, (s8, s16)) if features else (mass, prob)
 
 
 def load_training_data(prefixes: list[Path]) -> tuple[np.ndarray, np.ndarray, list[dict]]:

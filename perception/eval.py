@@ -198,7 +198,26 @@ def head_metrics(logits: np.ndarray, y: np.ndarray, temperature: float) -> dict:
     }
 
 
-def _group_metrics(logits, y, meta, temperature) -> dict:
+def gated_metrics(logits, y, temperature, called_opaque) -> dict:
+    """The decision rule of the pipeline with its opacity gate, per crop: abstain where the gate
+    calls the box opaque or the top calibrated probability is below the abstain threshold;
+    ``sent_right`` (a class sent, and right), ``abstain_rate``, ``abstained_or_right``."""
+    from exolift.perception.calibration import ABSTAIN_THRESHOLD, softmax_t
+
+    if len(y) == 0:
+        return {"n": 0}
+    pt = softmax_t(logits, temperature)
+    right = pt.argmax(1) == y
+    abst = np.asarray(called_opaque, bool) | (pt.max(1) < ABSTAIN_THRESHOLD)
+    return {
+        "n": int(len(y)),
+        "sent_right": float((right & ~abst).mean()),
+        "abstain_rate": float(abst.mean()),
+        "abstained_or_right": float((abst | right).mean()),
+    }
+
+
+def _group_metrics(logits, y, meta, temperature, called_opaque=None) -> dict:
     from exolift.perception.train import LATCH_RANGE_M
 
     d = np.array([m["depth_m"] for m in meta], float)
@@ -208,6 +227,8 @@ def _group_metrics(logits, y, meta, temperature) -> dict:
     out["latch_range"] = head_metrics(logits[near], y[near], temperature)
     out["catalogue_layouts"] = head_metrics(logits[~gen], y[~gen], temperature)
     out["generated_layouts"] = head_metrics(logits[gen], y[gen], temperature)
+    if called_opaque is not None:
+        out["with_gate"] = gated_metrics(logits, y, temperature, called_opaque)
     return out
 
 
@@ -279,6 +300,11 @@ def evaluate(cfg: EvalConfig, weights: Path | None = None, progress=None) -> dic
         from exolift.perception.counting import CountingModel
 
         counter = CountingModel(folder)
+    gate = None
+    from exolift.perception.opacity import OPACITY_WEIGHTS, OpacityGate
+
+    if (folder / OPACITY_WEIGHTS).is_file():  # (a folder of retrained weights may lack it)
+        gate = OpacityGate(folder, backbone=None if counter is None else counter.backbone)
     out = {
         "seed": int(cfg.seed),
         "weights": str(folder),
@@ -316,10 +342,19 @@ def evaluate(cfg: EvalConfig, weights: Path | None = None, progress=None) -> dic
 
             crops, geom, _ = crop_arrays(data)
             feats = _features(first.backbone, crops) if cls_heads else None
+            called = None
+            if gate is not None:
+                p_op = gate(crops)
+                called = p_op >= gate.threshold
+                entry["opacity_gate"] = {
+                    "threshold": gate.threshold,
+                    "mean_p_opaque": float(p_op.mean()),
+                    "called_opaque": float(called.mean()),
+                }
             if counter is not None:
                 mass, prob = counter.predict(crops, geom)
                 logp = np.log(np.clip(prob, 1e-12, None))
-                entry["heads"][COUNTING] = _group_metrics(logp, y, meta, 1.0)
+                entry["heads"][COUNTING] = _group_metrics(logp, y, meta, 1.0, called)
                 truth = np.array([m["mass_kg"] for m in meta])
                 entry["heads"][COUNTING]["mass_mae_kg"] = float(np.abs(mass - truth).mean())
             for h in cls_heads:
@@ -332,7 +367,7 @@ def evaluate(cfg: EvalConfig, weights: Path | None = None, progress=None) -> dic
                         ]
                     ).numpy()
                 entry["heads"][h] = _group_metrics(
-                    logits, y, meta, out["temperatures"][h]["temperature"]
+                    logits, y, meta, out["temperatures"][h]["temperature"], called
                 )
         out["groups"][name] = entry
     if cfg.detector_views:
@@ -373,6 +408,27 @@ def markdown_table(res: dict) -> str:
                 f"{_f(m['generated_layouts'].get('accuracy'))} | {_f(m['ece_uncalibrated'])} | "
                 f"{_f(m['ece'])} | {_f(m['abstain_rate'])} | {_f(m['accuracy_not_abstained'])} |"
             )
+    gated = [
+        (name, g, h, m["with_gate"])
+        for name, g in res["groups"].items()
+        for h, m in g["heads"].items()
+        if "with_gate" in m
+    ]
+    if gated:
+        lines += [
+            "",
+            "With the opacity gate (abstain where it calls the box opaque, or below the "
+            "abstain threshold):",
+            "",
+            "| group | called opaque | head | class sent and right | abstain "
+            "| abstained or right |",
+            "|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {name} | {_f(g['opacity_gate']['called_opaque'])} | {h} | {_f(w['sent_right'])} "
+            f"| {_f(w['abstain_rate'])} | {_f(w['abstained_or_right'])} |"
+            for name, g, h, w in gated
+        ]
     if "counting_sigma_kg" in res and "counting_sigma_rel" in res:
         lines += [
             "",

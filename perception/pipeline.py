@@ -433,7 +433,11 @@ class VisionPipeline(_Perception):
     nearer than 2 m, not cut, on a sustained approach (:func:`sustained_approach`). The
     decision is the averaged class, or an **abstention** (``predicted_class`` -1, no class
     sent, the controller keeps its fallback) when its probability is below
-    ``abstain_threshold``. After the latch the pipeline keeps watching: if another box is then
+    ``abstain_threshold``, or when the box's shell is opaque: the opacity gate
+    (:class:`perception.opacity.OpacityGate`) gives each classified frame a P(opaque), and a
+    mean over the track's frames at or above its threshold abstains (an opaque shell shows
+    nothing of the contents: any class would be a guess; ``abstain_reason`` says which rule
+    abstained). After the latch the pipeline keeps watching: if another box is then
     latched (the selection changed) before the latched one was nearer than ``FINAL_DEPTH_M``,
     it decides again on that box.
 
@@ -460,6 +464,8 @@ class VisionPipeline(_Perception):
             where none fits the classifier file; not accepted with ``head="counting"``).
         speedups: the per-frame savings in use (:data:`SPEEDUPS`; default all, ``()`` the
             pipeline as before issue 15; the decisions are the same).
+        opacity_gate: abstain on boxes the gate calls opaque (``robust`` only; default on;
+            the weights folder must hold ``opacity_gate.pt``).
 
     Attributes:
         last_frame: after each processed frame, ``{"t_s", "rgb", "depth_m", "boxes", "scores",
@@ -490,6 +496,7 @@ class VisionPipeline(_Perception):
         abstain_threshold: float | None = None,
         temperature: float | None = None,
         speedups: tuple[str, ...] | None = None,
+        opacity_gate: bool = True,
     ) -> None:
         speedups = SPEEDUPS if speedups is None else tuple(speedups)
         unknown = [x for x in speedups if x not in SPEEDUPS]
@@ -557,6 +564,18 @@ class VisionPipeline(_Perception):
         if not 0.0 <= thr <= 1.0:
             raise PerceptionError(f"abstain_threshold must lie in [0, 1], got {thr}")
         self.abstain_threshold = thr if self.robust else 0.0
+        self.gate = None
+        if opacity_gate and self.robust:
+            from exolift.perception.opacity import OPACITY_WEIGHTS, OpacityGate
+
+            if not (folder / OPACITY_WEIGHTS).is_file():
+                raise PerceptionError(
+                    f"opacity_gate: {folder} has no {OPACITY_WEIGHTS}; copy the shipped one "
+                    "into it (assets/perception) or set [perception] opacity_gate = false"
+                )
+            shared = self.counter.backbone if self.counter is not None else None
+            self.gate = OpacityGate(folder, backbone=shared)
+        self._p_opaque = math.nan
         self.threshold = float(threshold)
         self.crop_scale = int(crop_scale)
         self.speedups = frozenset(speedups)
@@ -606,11 +625,21 @@ class VisionPipeline(_Perception):
         crop = crop_square(hi, box * self.crop_scale, 128)
         geom = geom_features([d * (box[2] - box[0]) / f], [d * (box[3] - box[1]) / f], [d])
         if self.counter is not None:
-            mass, prob = self.counter.predict(crop[None], geom)
+            if self.gate is None:
+                mass, prob = self.counter.predict(crop[None], geom)
+            else:  # the gate reads the backbone taps the counting model made
+                mass, prob, taps = self.counter.predict(crop[None], geom, features=True)
+                self._p_opaque = float(self.gate.from_features(*taps)[0])
             self._mass_kg = float(mass[0])
             return np.asarray(prob[0], dtype=np.float64), crop
-        with torch.no_grad():
-            logits = self.classifier(crops_to_input(crop[None]), geom)[0].numpy()
+        with torch.no_grad():  # (PayloadClassifier.forward, keeping the backbone's taps)
+            taps = self.classifier.backbone(crops_to_input(crop[None]))
+            logits = self.classifier.head(taps["head"], geom)[0].numpy()
+        if self.gate is not None:  # on the taps the classifier's backbone made (float16, as
+            # crop_features gives them to the counting model and gave them to the gate's fit)
+            self._p_opaque = float(
+                self.gate.from_features(taps["s8"].half(), taps["s16"].half())[0]
+            )
         z = logits.astype(np.float64) / self.temperature
         p = np.exp(z - z.max())
         return p / p.sum(), crop
@@ -631,6 +660,7 @@ class VisionPipeline(_Perception):
                 "depths": [],
                 "probs": [],
                 "masses": [],
+                "opaque": [],
                 "misses": 0,
                 "t0": t_s,
             }
@@ -764,6 +794,8 @@ class VisionPipeline(_Perception):
             tr["probs"].append(prob)
             if self.counter is not None:
                 tr["masses"].append(self._mass_kg)
+            if self.gate is not None:
+                tr["opaque"].append(self._p_opaque)
         trigger = sel.trigger and sustained_approach(tr["depths"])
         if not trigger:
             # near but not (yet) a latch: hold the re-arm until a frame with nothing near
@@ -772,7 +804,11 @@ class VisionPipeline(_Perception):
             return HOLD
         mean = np.mean(tr["probs"], axis=0)
         pred = int(np.argmax(mean))
-        abstained = bool(mean[pred] < self.abstain_threshold)
+        p_opaque = float(np.mean(tr["opaque"])) if tr["opaque"] else None
+        opaque = p_opaque is not None and p_opaque >= self.gate.threshold
+        unsure = bool(mean[pred] < self.abstain_threshold)
+        abstained = bool(opaque or unsure)
+        reason = "opaque" if opaque else "low_confidence" if unsure else None
         self.last_frame.update(
             predicted_class=-1 if abstained else pred, probabilities=mean, crop=crop
         )
@@ -789,7 +825,10 @@ class VisionPipeline(_Perception):
                 "frames_averaged": len(tr["probs"]),
                 "score": float(scores[sel.index]),
                 "abstained": abstained,
+                "abstain_reason": reason,
                 "abstain_threshold": self.abstain_threshold,
+                "p_opaque": p_opaque,
+                "opacity_threshold": None if self.gate is None else self.gate.threshold,
                 "temperature": self.temperature,
                 "calibrated": self.calibrated,
                 "redecision": redecision,

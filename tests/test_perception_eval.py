@@ -57,6 +57,22 @@ def test_head_metrics_closed_forms():
     assert hot["abstain_rate"] == 1.0 and hot["ece"] == pytest.approx(1 / 3, abs=1e-4)
 
 
+def test_gated_metrics_closed_forms():
+    """The gate's call abstains whatever the head says; a right class is counted only where it
+    was sent; abstained-or-right is their union."""
+    y = np.array([0, 1, 2, 2])
+    sure = np.eye(3)[y] * 50.0
+    none = ev.gated_metrics(sure, y, 1.0, np.zeros(4, bool))
+    assert none == {"n": 4, "sent_right": 1.0, "abstain_rate": 0.0, "abstained_or_right": 1.0}
+    wrong = np.eye(3)[(y + 1) % 3] * 50.0
+    called = np.array([True, True, False, False])
+    g = ev.gated_metrics(wrong, y, 1.0, called)
+    assert g["sent_right"] == 0.0 and g["abstain_rate"] == 0.5 and g["abstained_or_right"] == 0.5
+    g = ev.gated_metrics(sure, y, 1.0, called)  # right but stopped by the gate: not sent
+    assert g["sent_right"] == 0.5 and g["abstained_or_right"] == 1.0
+    assert ev.gated_metrics(sure[:0], y[:0], 1.0, called[:0]) == {"n": 0}
+
+
 def test_eval_streams_are_never_a_splits():
     from exolift.perception.dataset import DatasetConfig, DatasetError, render_split
 
@@ -106,6 +122,12 @@ def test_cli_writes_json_and_markdown_deterministically(tmp_path):
     assert set(a["groups"]) == set(ev.GROUPS)
     md = (tmp_path / "a" / "eval.md").read_text()
     assert all(g in md for g in ev.GROUPS) and "Detector on unseen shell colours" in md
+    # the shipped weights have the opacity gate: every group reports it, every head gated
+    for g in a["groups"].values():
+        if g["crops"]:
+            assert 0.0 <= g["opacity_gate"]["called_opaque"] <= 1.0
+            assert all("with_gate" in m for m in g["heads"].values())
+    assert "With the opacity gate" in md
     # refuses to overwrite its own output without --overwrite
     assert main([*args, "--out", str(tmp_path / "a")]) == 2
 

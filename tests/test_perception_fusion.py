@@ -128,7 +128,7 @@ def test_fusion_vision_first_then_reactive_confirms_or_corrects(vision_k, agreem
 # -------------------------------------------------------------------- honest scoring
 
 
-def _summary(decisions):
+def _summary(decisions, box_type="clear_20l"):
     from exolift.experiments.trial.options import TrialOptions
     from exolift.experiments.trial.run import perception_summary
 
@@ -139,7 +139,9 @@ def _summary(decisions):
         "box_in_hands_kg": np.where((t >= 4.8) & (t < 6.5), 5.0, 0.0),
         "payload_class_est": np.where(t >= 4.9, 0, -1),
     }
-    result = SimpleNamespace(reference=SimpleNamespace(cycles=cycles), log=log)
+    result = SimpleNamespace(
+        reference=SimpleNamespace(cycles=cycles), log=log, boxes=[{"id": "b0", "type": box_type}]
+    )
     perc = SimpleNamespace(decisions=decisions, frames_processed=0)
     return perception_summary(perc, result, TrialOptions(perception="vision"))
 
@@ -173,6 +175,24 @@ def test_abstention_late_and_superseded_decisions_score_wrong():
     s = _summary([_dec("box_b0", 0, t=3.0), _dec(None, 2, t=4.0)])  # re-decided, wrongly
     assert [d["in_force_at_onset"] for d in s["decisions"]] == [False, True]
     assert s["accuracy"] == 0.0 and s["decisions_on_lifted_box"] == 1
+
+
+def test_opaque_lifts_count_an_abstention_on_the_lifted_box_as_no_wrong_class():
+    """A lift of an opaque box is scored apart: an abstention on that box (no class sent, the
+    controller's fallback) or the right class counts; a class guessed wrong, an abstention on
+    another box or no decision does not. Translucent lifts stay scored as the accuracy is."""
+    opaque = "opaque_yellow_tote"
+    s = _summary([_dec("box_b0", -1, abstained=True)], box_type=opaque)
+    assert s["opaque_lifts"] == 1 and s["opaque_abstained_or_right"] == 1.0
+    assert s["translucent_lifts"] == 0 and s["translucent_accuracy"] is None
+    assert s["accuracy"] == 0.0  # the abstention is still no right class
+    assert _summary([_dec("box_b0", 0)], box_type=opaque)["opaque_abstained_or_right"] == 1.0
+    for wrong in ([_dec("box_b0", 2)], [_dec("box_b1", -1, abstained=True)], []):
+        assert _summary(wrong, box_type=opaque)["opaque_abstained_or_right"] == 0.0
+    s = _summary([_dec("box_b0", -1, abstained=True)])
+    assert s["opaque_lifts"] == 0 and s["opaque_abstained_or_right"] is None
+    assert s["translucent_lifts"] == 1 and s["translucent_accuracy"] == 0.0
+    assert _summary([_dec("box_b0", 0)])["translucent_accuracy"] == 1.0
 
 
 def test_level_held_from_200_ms_after_lift_off():
@@ -209,6 +229,34 @@ def test_pipeline_metrics_report_selection_and_classification_separately():
     assert m["confusion_matrix"]["columns_predicted"] == ["light", "medium", "heavy", "none"]
     assert m["confusion_matrix"]["counts"] == [[1, 0, 0, 1], [0, 0, 0, 1], [0, 1, 0, 0]]
     assert m["precision"] == {"light": 1.0, "medium": 0.0, "heavy": None}
+
+
+def test_pipeline_metrics_score_opaque_lifts_apart():
+    """Opaque lifts: an abstention on the lifted box or the right class counts, a wrong class,
+    an abstention on another box and no decision do not; unknown shells are in neither."""
+    import pandas as pd
+
+    from exolift.experiments.analysis.stats import pipeline_metrics
+
+    d = pd.DataFrame(
+        {
+            "subject_id": ["s0"] * 6,
+            "box_id": ["b2"] * 5 + ["b0"],
+            "seen_box": ["b2", "b2", "b2", "b1", None, "b0"],
+            "abstained": [True, False, False, True, False, False],
+            "true_class": ["heavy"] * 5 + ["light"],
+            "predicted_class": [None, "heavy", "medium", None, None, "light"],
+            "correct_before_onset": [False, True, False, False, False, True],
+            "translucent": [False] * 5 + [True],
+        }
+    )
+    m = pipeline_metrics(d)
+    assert m["opaque_lifts"] == 5 and m["opaque_abstained_or_right"] == pytest.approx(2 / 5)
+    assert m["translucent_lifts"] == 1 and m["translucent_accuracy"] == 1.0
+    d["translucent"] = [None] * 6
+    m = pipeline_metrics(d)
+    assert m["opaque_lifts"] == m["translucent_lifts"] == 0
+    assert m["opaque_abstained_or_right"] is None and m["translucent_accuracy"] is None
 
 
 def test_with_the_insoles_the_camera_is_scored_on_its_own_decisions():

@@ -42,9 +42,10 @@ def test_shipped_weights_match_their_checksums():
     lines = (folder / "SHA256SUMS").read_text().split("\n")
     sums = dict(reversed(line.split("  ")) for line in lines if line.strip())
     shipped = {"detector_head.pt", "classifier_cnn.pt", "classifier_attention.pt"}
-    # issue 13: the counting model and a detector head trained on domain-randomised frames
-    # ship beside them, in new files
-    assert shipped <= set(sums) <= shipped | {"counting_density.pt", "detector_head_dr.pt"}
+    # issue 13: the counting model, a detector head trained on domain-randomised frames and
+    # the opacity gate ship beside them, in new files
+    extra = {"counting_density.pt", "detector_head_dr.pt", "opacity_gate.pt"}
+    assert shipped <= set(sums) <= shipped | extra
     for name, digest in sums.items():
         assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest
     assert (folder / "COMMAND.txt").read_text().startswith("exolift perception train")

@@ -483,6 +483,21 @@ def headline_rows(results: pd.DataFrame, opt: dict | None, st: dict | None) -> l
                 "verdict": _verdict_ci(0.8241, lo, hi),
             }
         )
+        if p.get("opaque_lifts"):
+            # opaque shells hide the contents: there the pipeline should abstain (no class
+            # sent) or be right, never guess wrong (issue 13); not a quantity of the paper
+            no = p["opaque_lifts"]
+            lo, hi = wilson(int(round(p["opaque_abstained_or_right"] * no)), no)
+            rows.append(
+                {
+                    "quantity": f"{'vision ' if fused else ''}opaque boxes: abstained or right %",
+                    "virtual": _f(100 * p["opaque_abstained_or_right"]),
+                    "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
+                    "n": no,
+                    "paper": "-",
+                    "verdict": "not in the paper (its boxes were translucent); not compared",
+                }
+            )
         cm = np.asarray(p["confusion_matrix"]["counts"])
         for j, c in enumerate(p["confusion_matrix"]["rows_true"]):
             npred = int(cm[:, j].sum())

@@ -161,7 +161,7 @@ def vision_decisions(decisions: pd.DataFrame) -> pd.DataFrame | None:
         return None
     if not set(VISION_COLUMNS) <= set(decisions.columns):
         return None
-    keep = ("subject_id", "trial_id", "box_id", "true_class", "lift_onset_s")
+    keep = ("subject_id", "trial_id", "box_id", "true_class", "lift_onset_s", "translucent")
     out = decisions[[c for c in keep if c in decisions.columns]].copy()
     for src, dst in VISION_COLUMNS.items():
         out[dst] = decisions[src].to_numpy()
@@ -184,12 +184,26 @@ def _selection_metrics(d: pd.DataFrame, pred: pd.Series) -> dict:
     classed = on_box & ~abst & pred.notna()
     sel = float(on_box.mean())
     cls = float((pred[classed] == d.loc[classed, "true_class"]).mean()) if classed.any() else None
-    return {
+    out = {
         "selection_accuracy": sel,
         "classification_accuracy": cls,
         "selection_x_classification": None if cls is None else sel * cls,
         "abstentions": int(abst.sum()),
     }
+    if "translucent" in d.columns and "correct" in d.columns:
+        # lifts of opaque boxes scored apart (issue 13): no class sent on the lifted box (an
+        # abstention) or the right one; translucent lifts as the accuracy is
+        shell = d["translucent"]
+        opaque = (shell == False).to_numpy()  # noqa: E712 (None: unknown shell, in neither)
+        clear = (shell == True).to_numpy()  # noqa: E712
+        ok = (on_box & (abst | d["correct"].astype(bool))).to_numpy()
+        out["opaque_lifts"] = int(opaque.sum())
+        out["opaque_abstained_or_right"] = float(ok[opaque].mean()) if opaque.any() else None
+        out["translucent_lifts"] = int(clear.sum())
+        out["translucent_accuracy"] = (
+            float(d["correct"].to_numpy()[clear].mean()) if clear.any() else None
+        )
+    return out
 
 
 # ---------------------------------------------------------------------------- EMG reduction

@@ -163,6 +163,7 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
         b["id"]: PAYLOAD_CLASSES[int(b["class"])] for b in summary.get("boxes", []) if "class" in b
     }
     decs = per.get("decisions", [])
+    shell = _translucent_shells(summary.get("boxes", []))
     rows = []
     for c in summary["metrics"].get("lift_cycles", []):
         box = c["box"]
@@ -200,11 +201,14 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
                 "correct_before_onset": bool(d is not None and d["correct_before_onset"]),
                 "seen_box": None if d is None else d.get("seen_box"),
                 "abstained": bool(d is not None and d.get("abstained", False)),
+                "abstain_reason": None if d is None else d.get("abstain_reason"),
+                "translucent": shell.get(box),
                 "source": None if d is None else d.get("source"),
                 "vision_predicted_class": v_class,
                 "vision_decided_at_s": None if v is None else float(v["decided_at_s"]),
                 "vision_seen_box": None if v is None else v.get("seen_box"),
                 "vision_abstained": bool(v is not None and v.get("abstained", False)),
+                "vision_abstain_reason": None if v is None else v.get("abstain_reason"),
                 "vision_correct_before_onset": bool(
                     v is not None
                     and v.get("seen_box") == box
@@ -215,6 +219,18 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
             }
         )
     return rows
+
+
+def _translucent_shells(boxes) -> dict:
+    """Box id -> whether its shell is translucent (the catalogue's type; None: unknown)."""
+    from exolift.sim.boxes import load_catalogue
+
+    cat = load_catalogue()
+    return {
+        b["id"]: cat.box_type(b["type"]).translucent if b.get("type") in cat.box_types else None
+        for b in boxes
+        if "id" in b
+    }
 
 
 class TrialFolderError(CampaignError):

@@ -46,6 +46,9 @@ class TrialOptions:
     perception_head: str = DEFAULT_HEAD
     #: detector head of the vision pipeline (``[perception] detector``): shipped or dr
     perception_detector: str = "shipped"
+    #: abstain on boxes the opacity gate calls opaque (``[perception] opacity_gate``; ``vision``
+    #: and ``fused``; :class:`perception.opacity.OpacityGate`)
+    perception_opacity_gate: bool = True
     confusion_matrix: tuple = DEFAULT_CONFUSION
     ablations: tuple[str, ...] = ()
     drive: str = "controller"  # or "prescribed": ideal hip torque, peak_nm * sin(trunk flexion)
@@ -199,6 +202,7 @@ _OPTION_RULES = {
     "perception_detector": lambda k, v: choice(
         k, v, tuple(DETECTOR_HEADS), what="detector head", error=TrialInputError
     ),
+    "perception_opacity_gate": _bool,
     "confusion_matrix": _confusion,
     "ablations": lambda k, v: string_list(k, v, ABLATIONS, error=TrialInputError),
     "drive": lambda k, v: choice(
@@ -317,6 +321,7 @@ _SECTION_KEYS = {
         "perception_dropout",
         "perception_head",
         "perception_detector",
+        "perception_opacity_gate",
     ),
     "imu": ("imu_noise",),
 }

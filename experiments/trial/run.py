@@ -84,7 +84,11 @@ def _perception(model, opts: TrialOptions, seed: int):
         return pp.OraclePerception(model, **kw)
     if opts.perception == "confusion":
         return pp.ConfusionPerception(model, opts.confusion_matrix, **kw)
-    heads = dict(head=opts.perception_head, detector=opts.perception_detector)
+    heads = dict(
+        head=opts.perception_head,
+        detector=opts.perception_detector,
+        opacity_gate=opts.perception_opacity_gate,
+    )
     if opts.perception in ("reactive", "fused"):
         from exolift.perception.fusion import FusedPerception
 
@@ -288,6 +292,8 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
             "agreement",
             "vision_class",
             "mass_kg",
+            "abstain_reason",
+            "p_opaque",
         ):
             if key in dec:
                 entry[key] = dec[key]
@@ -324,6 +330,24 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
         else None
     )
     levels = _levels_after_lift_off(result, cycles, class_of)
+    shell = _shells(result)
+    by_lift = {i: decisions[j] for i, j in in_force.items()}
+
+    def shell_score(translucent: bool) -> tuple[int, float | None]:
+        lifts = [i for i, c in enumerate(cycles) if shell.get(c.box) is translucent]
+        ok = 0
+        for i in lifts:
+            d = by_lift.get(i)
+            if d is None:
+                continue
+            if translucent:
+                ok += d["correct_before_onset"]
+            else:  # no class sent on the lifted box, or the right one
+                ok += d["seen_box"] == d["box_id"] and (d["abstained"] or d["correct_before_onset"])
+        return len(lifts), (ok / len(lifts) if lifts else None)
+
+    n_translucent, translucent_acc = shell_score(True)
+    n_opaque, opaque_ok = shell_score(False)
     held = [lv["right_from_deadline"] for lv in levels if lv["lift_off_s"] is not None]
     return {
         "mode": opts.perception,
@@ -343,11 +367,27 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
         "abstentions": sum(d["abstained"] for d in decisions),
         "abstained_at_onset": sum(d["abstained"] for d in final),
         "lifts_without_decision": n_lifts - len(final),
+        "translucent_lifts": n_translucent,
+        "translucent_accuracy": translucent_acc,
+        "opaque_lifts": n_opaque,
+        "opaque_abstained_or_right": opaque_ok,
         "right_level_by_deadline_fraction": sum(held) / len(held) if held else None,
         "level_deadline_s": LEVEL_DEADLINE_S,
         "lift_levels": levels,
         "frames_processed": int(perception.frames_processed),
     }
+
+
+def _shells(result: TrialResult) -> dict[str, bool]:
+    """Box id -> whether its shell is translucent (the catalogue's type; missing: unknown)."""
+    from exolift.sim.boxes import load_catalogue
+
+    cat = load_catalogue()
+    out = {}
+    for b in getattr(result, "boxes", None) or ():
+        if b.get("type") in cat.box_types:
+            out[str(b["id"])] = cat.box_type(b["type"]).translucent
+    return out
 
 
 def _levels_after_lift_off(result: TrialResult, cycles, class_of) -> list[dict]:
