@@ -53,11 +53,57 @@ def set_state(model: mujoco.MjModel, data: mujoco.MjData, qpos) -> None:
     mujoco.mj_tendon(model, data)
 
 
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+MATCH_IOU = 0.5
+"""A detection that contains no box's centre is the box whose image outline (clipped to the
+frame) it overlaps with at least this IoU (a box partly out of the frame, or seen from so
+near that its centre projects outside the detection of its visible part)."""
+
+
+def box_geoms(model: mujoco.MjModel, boxes: dict[str, int]) -> dict[str, list[int]]:
+    """Each box's geoms (shell and contents: the geoms of its body)."""
+    return {
+        name: [g for g in range(model.ngeom) if model.geom_bodyid[g] == b]
+        for name, b in boxes.items()
+    }
+
+
+def box_outline(sensors: HipSensors, data: mujoco.MjData, geoms: list[int]) -> np.ndarray | None:
+    """A box's pixel box ``x0, y0, x1, y1`` in the RGB frame: the projected corners of its
+    geoms' bounding boxes, clipped to the frame; None if (partly) behind the camera or less
+    than 2 px wide or high in the frame."""
+    m = sensors.model
+    w, h = sensors.rgb_size
+    corners = []
+    for g in geoms:
+        c, hs = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        R = data.geom_xmat[g].reshape(3, 3)
+        corners.append((c + _SIGNS * hs) @ R.T + data.geom_xpos[g])
+    pc = sensors.to_rgb_camera(data, np.concatenate(corners))
+    if np.any(pc[:, 2] > -0.05):
+        return None
+    uv = sensors.project_rgb(pc)
+    x0, y0 = np.clip(uv.min(0), 0, [w, h])
+    x1, y1 = np.clip(uv.max(0), 0, [w, h])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    return np.array([x0, y0, x1, y1], dtype=np.float64)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
 def match_detections(
     sensors: HipSensors, data: mujoco.MjData, boxes: dict[str, int], detections: np.ndarray
 ) -> list[str | None]:
     """Which scene box each detection is: the box whose centre projects into it, nearest to
-    its centre (``None`` where none does).
+    its centre; where no centre does, the box whose clipped image outline it overlaps most,
+    with IoU >= :data:`MATCH_IOU` (``None`` where neither holds).
 
     Args:
         sensors: the hip sensors the detections' RGB frame came from (camera and resolution).
@@ -72,6 +118,7 @@ def match_detections(
     front = pc[:, 2] < 0
     uv = sensors.project_rgb(np.where(front[:, None], pc, [[0.0, 0.0, -1.0]]))
     out: list[str | None] = []
+    outlines = None
     for b in detections:
         inside = (
             front
@@ -81,7 +128,12 @@ def match_detections(
             & (uv[:, 1] <= b[3])
         )
         if not inside.any():
-            out.append(None)
+            if outlines is None:
+                geoms = box_geoms(sensors.model, boxes)
+                outlines = [box_outline(sensors, data, geoms[n]) for n in names]
+            ious = [0.0 if o is None else _iou(o, np.asarray(b, float)) for o in outlines]
+            k = int(np.argmax(ious))
+            out.append(names[k] if ious[k] >= MATCH_IOU else None)
             continue
         d = np.hypot(uv[:, 0] - (b[0] + b[2]) / 2, uv[:, 1] - (b[1] + b[3]) / 2)
         out.append(names[int(np.argmin(np.where(inside, d, np.inf)))])
@@ -145,10 +197,7 @@ class HipView:
         size = {} if rgb_size is None or self.mode == "detector" else {"rgb_size": rgb_size}
         self.sensors = HipSensors(model, seed=seed, shadows=shadows, **size)
         self.rgb_size = self.sensors.rgb_size
-        self._box_geoms = {
-            name: [g for g in range(model.ngeom) if model.geom_bodyid[g] == b]
-            for name, b in self.boxes.items()
-        }
+        self._box_geoms = box_geoms(model, self.boxes)
 
     def __enter__(self) -> HipView:
         self.sensors.__enter__()
@@ -166,33 +215,20 @@ class HipView:
 
     def true_boxes(self, data) -> tuple[np.ndarray, list, np.ndarray]:
         """The scene's boxes in the RGB image: pixel boxes, body names, depth of the centre."""
-        w, h = self.rgb_size
-        m = self.model
-        to_cam, project = self.sensors.to_rgb_camera, self.sensors.project_rgb
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
         out, names, dist = [], [], []
         for name, geoms in self._box_geoms.items():
-            corners = []
-            for g in geoms:
-                c, hs = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-                local = c + signs * hs
-                R = data.geom_xmat[g].reshape(3, 3)
-                corners.append(local @ R.T + data.geom_xpos[g])
-            pc = to_cam(data, np.concatenate(corners))
-            if np.any(pc[:, 2] > -0.05):  # (partly) behind the camera
+            outline = box_outline(self.sensors, data, geoms)
+            if outline is None:  # (partly) behind the camera, or hardly in the frame
                 continue
-            uv = project(pc)
-            x0, y0 = np.clip(uv.min(0), 0, [w, h])
-            x1, y1 = np.clip(uv.max(0), 0, [w, h])
-            if x1 - x0 < 2 or y1 - y0 < 2:
-                continue
-            out.append([x0, y0, x1, y1])
+            out.append(outline.tolist())
             names.append(name)
-            dist.append(float(-to_cam(data, data.xpos[self.boxes[name]][None])[0, 2]))
+            dist.append(
+                float(-self.sensors.to_rgb_camera(data, data.xpos[self.boxes[name]][None])[0, 2])
+            )
         return np.array(out, dtype=np.float64).reshape(-1, 4), names, np.array(dist)
 
     def match(self, data, boxes: np.ndarray) -> list:
-        """Scene box whose centre projects into each detection (:func:`match_detections`)."""
+        """Scene box of each detection (:func:`match_detections`)."""
         return match_detections(self.sensors, data, self.boxes, boxes)
 
     def detect(self, data, rgb: np.ndarray, depth: np.ndarray | None = None) -> HipDetections:

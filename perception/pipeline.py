@@ -397,6 +397,20 @@ TRACK_IOU = 0.2
 """A detection continues the track when its IoU with the track's last box is at least this."""
 TRACK_MISSES = 3
 """Frames without the tracked box before the track is dropped."""
+REFIND_BEARING_DEG = 15.0
+"""A track started after the latch is the latched box found again (no re-decision) when its
+heading in the world differs from the latched box's last one by at most this, and its depth
+fits (``REFIND_SPEED_M_S``). Between what separates boxes and what one box drifts: the
+validation row's boxes stand 0.8 m apart, so from the 2 m latch range a neighbour lies ~22
+deg off (~33 deg in the recorded trial of tests/test_perception_speed.py); the latched box
+itself, lost at 1.68 m and found again at 1.25 m 0.5 s later in that trial (its detection
+then covering the box's near part), had moved 9.2 deg. The heading is the camera's yaw plus
+the detection centre's bearing in the image: the yaw stands in for the one a gyro on the
+camera integrates (a MEMS gyro drifts degrees per minute; a re-find bridges under a second)."""
+REFIND_SPEED_M_S = 2.0
+"""... depth at most ``REFIND_DEPTH_TOL_M`` beyond the latched box's last one and at most this
+speed (above brisk walking, ~1.5 m/s) times the time since, plus the tolerance, nearer."""
+REFIND_DEPTH_TOL_M = 0.15
 
 
 def _iou(a, b) -> float:
@@ -439,7 +453,9 @@ class VisionPipeline(_Perception):
     nothing of the contents: any class would be a guess; ``abstain_reason`` says which rule
     abstained). After the latch the pipeline keeps watching: if another box is then
     latched (the selection changed) before the latched one was nearer than ``FINAL_DEPTH_M``,
-    it decides again on that box.
+    it decides again on that box. A track that starts at the latched box's heading and at a
+    depth one could have walked to (``REFIND_BEARING_DEG``) is that box found again, after
+    the detector lost it: it stays latched, no new decision.
 
     Args:
         model: the trial's compiled scene (with the exoskeleton's hip cameras).
@@ -581,6 +597,8 @@ class VisionPipeline(_Perception):
         self.speedups = frozenset(speedups)
         self.frames_skipped = 0
         self.frames_depth = 0
+        #: new tracks taken as the latched box found again (``REFIND_BEARING_DEG``)
+        self.refinds = 0
         #: per processed frame, aligned with ``frame_wall_s``: "skipped" (frustum test only),
         #: "rendered" (RGB + detection, depth if a detection reached the threshold) or
         #: "classified" (also the crop's 2x render and the classifier)
@@ -644,7 +662,28 @@ class VisionPipeline(_Perception):
         p = np.exp(z - z.max())
         return p / p.sum(), crop
 
-    def _follow(self, t_s, boxes, sel, dist, cut) -> dict | None:
+    def _heading(self, data: mujoco.MjData, box: np.ndarray) -> float:
+        """World heading (rad, about z) of the ray through the detection's centre."""
+        w, h = self.sensors.rgb_size
+        f = self.sensors.rgb_focal_px
+        ray = np.array(
+            [((box[0] + box[2]) / 2 - w / 2) / f, (h / 2 - (box[1] + box[3]) / 2) / f, -1.0]
+        )
+        world = data.cam_xmat[self.sensors.rgb_cam].reshape(3, 3) @ ray
+        return math.atan2(world[1], world[0])
+
+    def _refound(self, lt: dict, tr: dict) -> bool:
+        """Is the new track ``tr`` the latched box ``lt`` found again (heading and depth)?"""
+        gap = tr["t0"] - lt["t_last"]
+        d, d_lt = tr["depths"][-1], lt["depths"][-1]
+        turn = abs((tr["heading"] - lt["heading"] + math.pi) % (2 * math.pi) - math.pi)
+        return bool(
+            math.degrees(turn) <= REFIND_BEARING_DEG
+            and d <= d_lt + REFIND_DEPTH_TOL_M
+            and d >= d_lt - REFIND_SPEED_M_S * gap - REFIND_DEPTH_TOL_M
+        )
+
+    def _follow(self, t_s, data, boxes, sel, dist, cut) -> dict | None:
         """Continue (or start) the track of the selected detection; the track or None."""
         tr = self._track
         if sel.index < 0:
@@ -667,6 +706,8 @@ class VisionPipeline(_Perception):
         tr["box"] = box
         tr["misses"] = 0
         tr["depths"].append(float(dist[sel.index]))
+        tr["heading"] = self._heading(data, box)
+        tr["t_last"] = t_s
         return tr
 
     # -- the per-frame savings (SPEEDUPS) ------------------------------------------------------
@@ -778,8 +819,12 @@ class VisionPipeline(_Perception):
             return self._process_paper(t_s, data, boxes, scores, dist, sel)
         if self._final:
             return HOLD
-        tr = self._follow(t_s, boxes, sel, dist, cut)
+        tr = self._follow(t_s, data, boxes, sel, dist, cut)
         lt = self._latched_track
+        if tr is not None and lt is not None and tr is not lt and len(tr["depths"]) == 1:
+            if self._refound(lt, tr):  # the latched box again, after the track lost it
+                self._latched_track = lt = tr
+                self.refinds += 1
         if tr is not None and tr is lt and tr["depths"][-1] < FINAL_DEPTH_M:
             self._final = True  # at the latched box: no re-decision until it is put down
             return HOLD

@@ -104,6 +104,34 @@ def _box_ahead_rig():
     return model, data
 
 
+def test_a_box_whose_centre_is_out_of_the_frame_is_matched_by_its_outline():
+    """Scoring: walked up to 0.8 m, the box's centre projects below the frame (v > 180) and a
+    detection of its visible part contains no centre; it is still that box (its clipped
+    outline overlaps the detection with IoU >= 0.5), and a detection elsewhere is no box."""
+    from exolift.perception.hipview import (
+        MATCH_IOU,
+        _iou,
+        box_geoms,
+        box_outline,
+        match_detections,
+        scene_boxes,
+    )
+    from exolift.perception.sensors import HipSensors
+
+    model, data = _box_ahead_rig()
+    data.mocap_pos[0] = (0.8, 0.0, 0.9)
+    mujoco.mj_forward(model, data)
+    sensors = HipSensors(model)
+    boxes = scene_boxes(model)
+    centre = sensors.project_rgb(sensors.to_rgb_camera(data, data.xpos[boxes["box_h"]][None]))
+    assert centre[0, 1] > sensors.rgb_size[1]  # below the frame
+    outline = box_outline(sensors, data, box_geoms(model, boxes)["box_h"])
+    seen = outline + np.array([6.0, 5.0, -6.0, -2.0])  # the detector's box of what is seen
+    assert _iou(outline, seen) >= MATCH_IOU
+    far = np.array([0.0, 0.0, 40.0, 40.0])
+    assert match_detections(sensors, data, boxes, np.array([seen, far])) == ["box_h", None]
+
+
 def test_paper_selection_decides_on_the_box_ahead_at_once():
     model, data = _box_ahead_rig()
     with VisionPipeline(model, latency_s=0.1, seed=0, selection="paper") as p:
@@ -190,6 +218,7 @@ def test_cli_train_refuses_data_it_cannot_train_on_before_training(
 # image boxes of three scripted detections: left of the image, centre, right (320 x 180)
 _SCRIPTED = {
     "A": [10.0, 60.0, 70.0, 110.0],
+    "A2": [10.0, 120.0, 70.0, 170.0],  # A's column, lower in the image: A seen nearer
     "B": [130.0, 60.0, 190.0, 110.0],
     "C": [250.0, 60.0, 310.0, 110.0],
 }
@@ -200,7 +229,7 @@ def _scripted_pipeline(monkeypatch, frames):
     (the detections of that frame at full confidence), classification a fixed, sure class
     per box (A light, B heavy, C medium); returns the decisions (seen box, class, frame)."""
     model, data = _box_ahead_rig()
-    classes = {"A": 0, "B": 2, "C": 1}
+    classes = {"A": 0, "A2": 0, "B": 2, "C": 1}
     with VisionPipeline(model, latency_s=0.0, seed=0, head="cnn") as p:
         script = iter(frames)
 
@@ -229,6 +258,7 @@ def _scripted_pipeline(monkeypatch, frames):
         monkeypatch.setattr(p, "_match", lambda _data, box: name_of(box))
         for k in range(len(frames)):
             p.update(0.1 * k, data, target_box=None, box_released=False)
+    _scripted_pipeline.refinds = p.refinds
     return [(d["seen_box"], d["predicted_class"], round(d["frame_t_s"], 1)) for d in p.decisions]
 
 
@@ -244,6 +274,26 @@ def test_a_box_found_late_is_decided_on_even_when_it_is_near_already(monkeypatch
     assert target_b[3]["B"] < FINAL_DEPTH_M
     got = _scripted_pipeline(monkeypatch, approach_a + target_b)
     assert got == [("A", 0, 0.4), ("B", 2, 0.8)]
+
+
+def test_the_latched_box_found_again_after_a_gap_is_not_decided_on_again(monkeypatch):
+    """A latched at 1.96 m, then undetected for 4 frames (the track dropped), then found again
+    nearer, lower in the image (no overlap with its last detection) but at its heading: the
+    same box, so no second decision (the recorded trial's third decision, on the latched box
+    cut by the image's bottom edge, was this); B found after the same gap, 37 deg off, is
+    decided on."""
+    approach_a = [{"A": d} for d in (2.4, 2.3, 2.2, 2.1, 1.96)]
+    gap = [{}] * 4
+    again = [{"A2": d} for d in (1.6, 1.5, 1.4, 1.3, 1.2)]
+    assert _scripted_pipeline(monkeypatch, approach_a + gap + again) == [("A", 0, 0.4)]
+    assert _scripted_pipeline.refinds == 1
+    other = [{"B": d} for d in (1.6, 1.5, 1.4, 1.3, 1.2)]
+    got = _scripted_pipeline(monkeypatch, approach_a + gap + other)
+    assert got == [("A", 0, 0.4), ("B", 2, 1.2)] and _scripted_pipeline.refinds == 0
+    # a box at A's heading but farther than A was (2.4 m, A last at 1.96 m): another box
+    far = [{"A2": d} for d in (2.4, 2.3, 2.2, 2.1, 1.96, 1.9)]
+    got = _scripted_pipeline(monkeypatch, approach_a + gap + far)
+    assert got == [("A", 0, 0.4), ("A2", 0, 1.3)] and _scripted_pipeline.refinds == 0
 
 
 def test_the_decision_is_final_once_the_latched_box_is_near(monkeypatch):
