@@ -152,6 +152,37 @@ def test_design_counts_and_fractional_conditions():
     assert len({t.trial_id for t in full}) == 24
 
 
+def test_the_vision_heads_reach_the_trials_and_old_designs_stay_as_they_were():
+    """--perception-head / --perception-detector: stored in the design and passed to every
+    trial's options; left unset, the design dict is the one written before the choice (a
+    campaign started then resumes) and the trials get TrialOptions' defaults."""
+    from exolift.experiments.trial.options import TrialOptions
+
+    d = cp.CampaignDesign("validation", subjects=1, perception="vision")
+    assert "perception_head" not in d.to_dict() and "perception_detector" not in d.to_dict()
+    task = cp.plan(d)[0].to_dict()
+    _, opts = runner.task_spec(task, d.to_dict())
+    base = TrialOptions()
+    assert (opts.perception_head, opts.perception_detector) == (
+        base.perception_head,
+        base.perception_detector,
+    )
+    dr = cp.CampaignDesign(
+        "validation",
+        subjects=1,
+        perception="vision",
+        perception_head="cnn",
+        perception_detector="dr",
+        held_out_boxes=True,
+    )
+    assert cp.CampaignDesign.from_dict(dr.to_dict()) == dr
+    spec, opts = runner.task_spec(task, dr.to_dict())
+    assert (opts.perception_head, opts.perception_detector) == ("cnn", "dr")
+    assert spec.held_out_boxes
+    with pytest.raises(cp.CampaignError, match="--perception-detector 'yolo'"):
+        cp.CampaignDesign("validation", perception_detector="yolo")
+
+
 def test_trial_ids_and_seeds_are_deterministic():
     d = cp.CampaignDesign("baseline", "full", subjects=3, seed=7)
     a, b = cp.plan(d), cp.plan(d)

@@ -110,6 +110,10 @@ class CampaignDesign:
     cycles: int | None = None  # baseline lifting cycles (None: 7)
     rounds: int | None = None  # validation rounds (None: 3)
     held_out_boxes: bool = False  # validation boxes of the held-out types and layouts
+    #: the vision pipeline's classifier and detector heads (``vision``, ``fused``); None: the
+    #: trial's defaults (:class:`experiments.trial.options.TrialOptions`)
+    perception_head: str | None = None
+    perception_detector: str | None = None
     #: user controllers compared beside the paper's conditions: ``{"spec":
     #: "package.module:Factory", "kwargs": {...}}`` each; the condition is named ``spec``
     controllers: tuple = ()
@@ -127,6 +131,17 @@ class CampaignDesign:
             raise CampaignError(
                 f"unknown perception {self.perception!r}; use {', '.join(PERCEPTION_MODES)}"
             )
+        from exolift.perception.pipeline import CLASSIFIER_HEADS, DETECTOR_HEADS
+
+        for name, flag, known in (
+            ("perception_head", "--perception-head", CLASSIFIER_HEADS),
+            ("perception_detector", "--perception-detector", tuple(DETECTOR_HEADS)),
+        ):
+            value = getattr(self, name)
+            if value is not None and value not in known:
+                raise CampaignInputError(
+                    f"{flag} {value!r} is not one of {', '.join(known)}; pick one of them"
+                )
         for name, rule in _DESIGN_RULES.items():
             value = getattr(self, name)
             if value is not None or name not in _OPTIONAL:
@@ -153,6 +168,9 @@ class CampaignDesign:
         ]
         if not d["controllers"]:  # campaigns without user controllers keep their old design
             del d["controllers"]
+        for key in ("perception_head", "perception_detector"):
+            if d[key] is None:  # (likewise: the trial defaults, as before the choice)
+                del d[key]
         return d
 
     @classmethod

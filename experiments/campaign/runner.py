@@ -86,6 +86,16 @@ def pick_task(queue: list[TrialTask], last_subject: int | None, running: set[int
     return first[best]
 
 
+def _heads(d: CampaignDesign) -> dict:
+    """The design's vision heads as TrialOptions fields (the trial defaults where unset)."""
+    out = {}
+    if d.perception_head is not None:
+        out["perception_head"] = d.perception_head
+    if d.perception_detector is not None:
+        out["perception_detector"] = d.perception_detector
+    return out
+
+
 def task_spec(task: dict, design: dict):
     """The :class:`TrialSpec` and :class:`TrialOptions` of a planned trial."""
     from exolift.experiments.campaign.cohort import virtual_subject
@@ -97,12 +107,15 @@ def task_spec(task: dict, design: dict):
     condition = task["condition"]
     user = d.controller(condition)
     if user is None:
-        opts = TrialOptions(perception=d.perception)
+        opts = TrialOptions(perception=d.perception, **_heads(d))
     else:  # a user controller: rebuilt here, in the worker, from its spec and kwargs
         from exolift.experiments.campaign.design import CONTROLLER_BASE_CONDITION
 
         opts = TrialOptions(
-            perception=d.perception, controller=user["spec"], controller_kwargs=user["kwargs"]
+            perception=d.perception,
+            controller=user["spec"],
+            controller_kwargs=user["kwargs"],
+            **_heads(d),
         )
         condition = CONTROLLER_BASE_CONDITION[d.protocol]
     spec = TrialSpec(

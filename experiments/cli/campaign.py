@@ -131,6 +131,19 @@ def add_campaign_parser(sub) -> None:
         help="validation rounds, each box lifted once per round (default 3)",
     )
     p.add_argument(
+        "--perception-head",
+        choices=("cnn", "attention", "counting"),
+        default=None,
+        help="classifier head of the vision pipeline (vision, fused; default counting)",
+    )
+    p.add_argument(
+        "--perception-detector",
+        choices=("shipped", "dr"),
+        default=None,
+        help="detector head of the vision pipeline (default shipped; dr finds the held-out "
+        "opaque box)",
+    )
+    p.add_argument(
         "--held-out-boxes",
         action="store_true",
         help="validation boxes of the types and layouts the vision models never trained on",
@@ -183,6 +196,8 @@ def _run_campaign(args) -> int:
         cycles=args.cycles,
         rounds=args.rounds,
         held_out_boxes=args.held_out_boxes,
+        perception_head=args.perception_head,
+        perception_detector=args.perception_detector,
     )
     workers = args.workers
     if workers is not None and workers < 1:
