@@ -169,3 +169,31 @@ def test_with_the_insoles_the_paper_is_compared_with_the_camera_only():
         r["quantity"] for r in report.headline_rows(results, None, {"pipeline": st["pipeline"]})
     }
     assert "pipeline accuracy %" in rows and not any(r.startswith("fused") for r in rows)
+
+
+def test_opaque_and_translucent_lifts_get_their_own_rows():
+    """With opaque lifts the camera's abstained-or-right share on them is reported with no
+    paper value, and its accuracy on the translucent lifts (the paper's kind) against 82.41 %;
+    without opaque lifts neither row appears."""
+    cm = [[6, 0, 0, 0], [0, 6, 0, 0], [0, 0, 0, 6]]
+    p = {
+        "n_decisions": 18,
+        "accuracy": 12 / 18,
+        "precision": {"light": 1.0, "medium": 1.0, "heavy": None},
+        "confusion_matrix": {"rows_true": ["light", "medium", "heavy"], "counts": cm},
+        "opaque_lifts": 6,
+        "opaque_abstained_or_right": 5 / 6,
+        "translucent_lifts": 12,
+        "translucent_accuracy": 11 / 12,
+    }
+    results = synthetic_results(2, seed=1)
+    rows = {r["quantity"]: r for r in report.headline_rows(results, None, {"pipeline": p})}
+    op = rows["opaque boxes: abstained or right %"]
+    assert op["virtual"] == "83.33" and op["n"] == 6 and op["paper"] == "-"
+    tr = rows["translucent boxes: accuracy %"]
+    assert tr["virtual"] == "91.67" and tr["n"] == 12 and tr["paper"] == "82.41"
+    lo, hi = report.wilson(11, 12)
+    assert tr["ci"] == f"[{100 * lo:.2f}, {100 * hi:.2f}]"
+    del p["opaque_lifts"]
+    rows = {r["quantity"] for r in report.headline_rows(results, None, {"pipeline": p})}
+    assert not any("opaque" in r or "translucent" in r for r in rows)

@@ -498,6 +498,19 @@ def headline_rows(results: pd.DataFrame, opt: dict | None, st: dict | None) -> l
                     "verdict": "not in the paper (its boxes were translucent); not compared",
                 }
             )
+            nt = p.get("translucent_lifts") or 0
+            if nt:  # the paper's own kind of box, apart from the opaque ones
+                lo, hi = wilson(int(round(p["translucent_accuracy"] * nt)), nt)
+                rows.append(
+                    {
+                        "quantity": f"{'vision ' if fused else ''}translucent boxes: accuracy %",
+                        "virtual": _f(100 * p["translucent_accuracy"]),
+                        "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
+                        "n": nt,
+                        "paper": "82.41",
+                        "verdict": _verdict_ci(0.8241, lo, hi),
+                    }
+                )
         cm = np.asarray(p["confusion_matrix"]["counts"])
         for j, c in enumerate(p["confusion_matrix"]["rows_true"]):
             npred = int(cm[:, j].sum())
