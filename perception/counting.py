@@ -469,16 +469,9 @@ def main(argv=None) -> int:
         {k: v.half() if v.is_floating_point() else v for k, v in head.state_dict().items()},
         out / COUNTING_WEIGHTS,
     )
-    from exolift.perception.calibration import _sha
+    from exolift.perception.models import record_sum
 
-    digest = _sha(out / COUNTING_WEIGHTS)
-    sums = out / "SHA256SUMS"
-    lines = [
-        ln
-        for ln in (sums.read_text().splitlines() if sums.is_file() else [])
-        if ln.strip() and not ln.endswith("  " + COUNTING_WEIGHTS)
-    ]
-    sums.write_text("".join(ln + "\n" for ln in lines) + f"{digest}  {COUNTING_WEIGHTS}\n")
+    digest = record_sum(out / COUNTING_WEIGHTS)
     meta = {
         "method": "item-mass density map (Lempitsky & Zisserman 2010) on frozen backbone features",
         "scale": metrics["scale"],

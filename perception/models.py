@@ -67,6 +67,23 @@ def read_sums(folder: Path) -> dict[str, str]:
     return sums
 
 
+def record_sum(path: Path) -> str:
+    """Enter ``path``'s sha256 in ``SHA256SUMS`` beside it (replacing its old line, keeping
+    the others); returns the digest."""
+    import hashlib
+
+    path = Path(path)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    sums = path.parent / SUMS_FILE
+    lines = [
+        ln
+        for ln in (sums.read_text().splitlines() if sums.is_file() else [])
+        if ln.strip() and not ln.endswith("  " + path.name)
+    ]
+    sums.write_text("".join(ln + "\n" for ln in lines) + f"{digest}  {path.name}\n")
+    return digest
+
+
 def verify_weights(path: Path) -> None:
     """Refuse ``path`` unless its sha256 matches its entry in ``SHA256SUMS`` beside it."""
     import hashlib

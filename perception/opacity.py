@@ -230,6 +230,16 @@ def main(argv=None) -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--data-command", default="", help="recorded: how --data/--eval were made")
     args = ap.parse_args(argv)
+    try:
+        return _run(args)
+    except InvalidInputError as exc:  # at the door, before any work: one line, exit 2
+        import sys
+
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
     import torch
 
     torch.set_num_threads(1)
@@ -254,9 +264,16 @@ def main(argv=None) -> int:
 def _train(args) -> int:
     import torch
 
+    for prefix in (*args.data, args.eval):  # all inputs checked before any work
+        if not Path(str(prefix) + ".npz").is_file() or not Path(str(prefix) + ".json").is_file():
+            raise InvalidInputError(
+                f"--data/--eval {prefix}: {prefix}.npz or {prefix}.json not found; render it "
+                "first (python -m exolift.perception.opacity render ...)"
+            )
+
     from exolift.perception.backbones import load_backbone
-    from exolift.perception.calibration import _sha
     from exolift.perception.counting import crop_features
+    from exolift.perception.models import record_sum
 
     backbone = load_backbone(upto="s16").eval()
     xs, ys, metas = [], [], []
@@ -275,14 +292,7 @@ def _train(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.save({k: torch.as_tensor(v) for k, v in state.items()}, out / OPACITY_WEIGHTS)
-    digest = _sha(out / OPACITY_WEIGHTS)
-    sums = out / "SHA256SUMS"
-    lines = [
-        ln
-        for ln in (sums.read_text().splitlines() if sums.is_file() else [])
-        if ln.strip() and not ln.endswith("  " + OPACITY_WEIGHTS)
-    ]
-    sums.write_text("".join(ln + "\n" for ln in lines) + f"{digest}  {OPACITY_WEIGHTS}\n")
+    digest = record_sum(out / OPACITY_WEIGHTS)
     meta = {
         "method": "logistic regression (scikit-learn) on pooled frozen backbone features",
         "threshold": OPACITY_THRESHOLD,

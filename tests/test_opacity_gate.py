@@ -142,3 +142,102 @@ def test_shipped_gate_on_fresh_held_out_crops():
     m = op.gate_metrics(p, metas, gate.threshold)
     assert m["crops"] >= 30 and 0 < sum(not x["translucent"] for x in metas) < len(metas)
     assert m["opaque_recall"] >= 0.9 and m["translucent_called_opaque"] <= 0.1
+
+
+def test_cli_refuses_missing_data_and_an_existing_prefix_in_one_line(tmp_path, capsys):
+    out = tmp_path / "w"
+    assert (
+        op.main(
+            [
+                "train",
+                "--data",
+                str(tmp_path / "none"),
+                "--eval",
+                str(tmp_path / "e"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "none.npz" in err and "render it first" in err
+    assert not out.exists()
+    (tmp_path / "taken.npz").write_bytes(b"")
+    assert (
+        op.main(
+            [
+                "render",
+                "--split",
+                "eval",
+                "--seed",
+                "1",
+                "--views",
+                "1",
+                "--out",
+                str(tmp_path / "taken"),
+            ]
+        )
+        == 2
+    )
+    assert "exists; choose a new prefix" in capsys.readouterr().err
+    assert (tmp_path / "taken.npz").read_bytes() == b""  # not overwritten
+
+
+def test_record_sum_replaces_the_files_line_and_keeps_the_others(tmp_path):
+    import hashlib
+
+    from exolift.perception.models import read_sums, record_sum
+
+    (tmp_path / "SHA256SUMS").write_text(f"{'a' * 64}  other.pt\n{'b' * 64}  gate.pt\n")
+    (tmp_path / "gate.pt").write_bytes(b"new weights")
+    digest = record_sum(tmp_path / "gate.pt")
+    assert digest == hashlib.sha256(b"new weights").hexdigest()
+    assert read_sums(tmp_path) == {"other.pt": "a" * 64, "gate.pt": digest}
+
+
+def test_render_and_train_write_a_gate_that_loads_checksummed(tmp_path):
+    """The module's two commands end to end on a small render: the folder gets the weights,
+    their SHA256SUMS line and opacity.json; OpacityGate loads them and reproduces the
+    recorded held-out figures."""
+    for split, seed, views in (("train", 41, 80), ("eval", 42, 12)):
+        assert (
+            op.main(
+                [
+                    "render",
+                    "--split",
+                    split,
+                    "--seed",
+                    str(seed),
+                    "--views",
+                    str(views),
+                    "--out",
+                    str(tmp_path / split),
+                ]
+            )
+            == 0
+        )
+    out = tmp_path / "w"
+    assert (
+        op.main(
+            [
+                "train",
+                "--data",
+                str(tmp_path / "train"),
+                "--eval",
+                str(tmp_path / "eval"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    gate = op.OpacityGate(out)
+    meta = gate.meta["eval_held_out_types"]
+    crops, metas = op._load(tmp_path / "eval")
+    again = op.gate_metrics(gate(crops), metas, gate.threshold)
+    for key in ("crops", "opaque_recall", "translucent_called_opaque"):
+        assert again[key] == pytest.approx(meta[key])
+    for t, row in meta["per_type"].items():
+        assert again["per_type"][t] == pytest.approx(row, abs=1e-6)  # (float32 weights)
+    assert gate.meta["fit"]["train_crops"] > 0 and 0 < gate.meta["fit"]["train_opaque"]

@@ -281,6 +281,24 @@ def _ci(values: np.ndarray) -> tuple[float, float, float, int]:
     return m, m - h, m + h, n
 
 
+def _rate_row(
+    quantity: str, rate: float, n: int, paper: float | None, why: str = "its boxes were translucent"
+) -> dict:
+    """A headline row of a proportion of ``n`` with its Wilson interval, compared with the
+    paper's proportion where it has one (else "-" and not compared, for the reason ``why``)."""
+    lo, hi = wilson(int(round(rate * n)), n)
+    return {
+        "quantity": quantity,
+        "virtual": _f(100 * rate),
+        "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
+        "n": n,
+        "paper": "-" if paper is None else _f(100 * paper),
+        "verdict": f"not in the paper ({why}); not compared"
+        if paper is None
+        else _verdict_ci(paper, lo, hi),
+    }
+
+
 def wilson(k: int, n: int) -> tuple[float, float]:
     """Wilson 95 % interval of a proportion."""
     if n == 0:
@@ -486,30 +504,23 @@ def headline_rows(results: pd.DataFrame, opt: dict | None, st: dict | None) -> l
         if p.get("opaque_lifts"):
             # opaque shells hide the contents: there the pipeline should abstain (no class
             # sent) or be right, never guess wrong (issue 13); not a quantity of the paper
-            no = p["opaque_lifts"]
-            lo, hi = wilson(int(round(p["opaque_abstained_or_right"] * no)), no)
+            who = "vision " if fused else ""
             rows.append(
-                {
-                    "quantity": f"{'vision ' if fused else ''}opaque boxes: abstained or right %",
-                    "virtual": _f(100 * p["opaque_abstained_or_right"]),
-                    "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
-                    "n": no,
-                    "paper": "-",
-                    "verdict": "not in the paper (its boxes were translucent); not compared",
-                }
+                _rate_row(
+                    f"{who}opaque boxes: abstained or right %",
+                    p["opaque_abstained_or_right"],
+                    p["opaque_lifts"],
+                    None,
+                )
             )
-            nt = p.get("translucent_lifts") or 0
-            if nt:  # the paper's own kind of box, apart from the opaque ones
-                lo, hi = wilson(int(round(p["translucent_accuracy"] * nt)), nt)
+            if p.get("translucent_lifts"):  # the paper's own kind of box, the opaque ones apart
                 rows.append(
-                    {
-                        "quantity": f"{'vision ' if fused else ''}translucent boxes: accuracy %",
-                        "virtual": _f(100 * p["translucent_accuracy"]),
-                        "ci": f"[{_f(100 * lo)}, {_f(100 * hi)}]",
-                        "n": nt,
-                        "paper": "82.41",
-                        "verdict": _verdict_ci(0.8241, lo, hi),
-                    }
+                    _rate_row(
+                        f"{who}translucent boxes: accuracy %",
+                        p["translucent_accuracy"],
+                        p["translucent_lifts"],
+                        0.8241,
+                    )
                 )
         cm = np.asarray(p["confusion_matrix"]["counts"])
         for j, c in enumerate(p["confusion_matrix"]["rows_true"]):
