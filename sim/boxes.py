@@ -297,6 +297,17 @@ class Catalogue:
                 f"(see {self._source_hint()})"
             ) from None
 
+    def translucent_of(self, boxes) -> dict[str, bool | None]:
+        """Box id -> whether its shell is translucent, for box records with ``id`` and
+        ``type`` (a trial summary's ``boxes``); None where the type is not in the catalogue."""
+        return {
+            str(b["id"]): self.box_types[b["type"]].translucent
+            if b.get("type") in self.box_types
+            else None
+            for b in boxes
+            if "id" in b
+        }
+
     def split(self, *, held_out: bool) -> tuple[list[str], list[str]]:
         """Return the ids of the held-out or of the training types and layouts.
 

@@ -562,3 +562,15 @@ def test_payload_class_boundaries(payload, expected):
 def test_payload_class_rejects_bad_masses(payload):
     with pytest.raises(ValueError):
         payload_class(payload)
+
+
+def test_translucent_of_reads_the_shells_alpha_and_marks_unknown_types():
+    cat = load_catalogue()
+    boxes = [
+        {"id": "b0", "type": "clear_20l"},
+        {"id": "b1", "type": "opaque_yellow_tote"},
+        {"id": "b2", "type": "no_such_type"},
+        {"type": "clear_20l"},  # no id: not a box record
+    ]
+    assert cat.translucent_of(boxes) == {"b0": True, "b1": False, "b2": None}
+    assert cat.box_type("clear_20l").rgba[3] < 1.0 <= cat.box_type("opaque_yellow_tote").rgba[3]

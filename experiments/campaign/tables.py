@@ -163,7 +163,9 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
         b["id"]: PAYLOAD_CLASSES[int(b["class"])] for b in summary.get("boxes", []) if "class" in b
     }
     decs = per.get("decisions", [])
-    shell = _translucent_shells(summary.get("boxes", []))
+    from exolift.sim.boxes import load_catalogue
+
+    shell = load_catalogue().translucent_of(summary.get("boxes", []))
     rows = []
     for c in summary["metrics"].get("lift_cycles", []):
         box = c["box"]
@@ -219,18 +221,6 @@ def decision_rows(trial_id: str, summary: dict, subject_id: str) -> list[dict]:
             }
         )
     return rows
-
-
-def _translucent_shells(boxes) -> dict:
-    """Box id -> whether its shell is translucent (the catalogue's type; None: unknown)."""
-    from exolift.sim.boxes import load_catalogue
-
-    cat = load_catalogue()
-    return {
-        b["id"]: cat.box_type(b["type"]).translucent if b.get("type") in cat.box_types else None
-        for b in boxes
-        if "id" in b
-    }
 
 
 class TrialFolderError(CampaignError):

@@ -330,7 +330,9 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
         else None
     )
     levels = _levels_after_lift_off(result, cycles, class_of)
-    shell = _shells(result)
+    from exolift.sim.boxes import load_catalogue
+
+    shell = load_catalogue().translucent_of(getattr(result, "boxes", None) or ())
     by_lift = {i: decisions[j] for i, j in in_force.items()}
 
     def shell_score(translucent: bool) -> tuple[int, float | None]:
@@ -376,18 +378,6 @@ def perception_summary(perception, result: TrialResult, opts: TrialOptions) -> d
         "lift_levels": levels,
         "frames_processed": int(perception.frames_processed),
     }
-
-
-def _shells(result: TrialResult) -> dict[str, bool]:
-    """Box id -> whether its shell is translucent (the catalogue's type; missing: unknown)."""
-    from exolift.sim.boxes import load_catalogue
-
-    cat = load_catalogue()
-    out = {}
-    for b in getattr(result, "boxes", None) or ():
-        if b.get("type") in cat.box_types:
-            out[str(b["id"])] = cat.box_type(b["type"]).translucent
-    return out
 
 
 def _levels_after_lift_off(result: TrialResult, cycles, class_of) -> list[dict]:
