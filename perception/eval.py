@@ -342,9 +342,11 @@ def evaluate(cfg: EvalConfig, weights: Path | None = None, progress=None) -> dic
 
             crops, geom, _ = crop_arrays(data)
             feats = _features(first.backbone, crops) if cls_heads else None
+            if counter is not None:  # (its backbone taps also feed the gate)
+                mass, prob, taps = counter.predict(crops, geom, features=True)
             called = None
             if gate is not None:
-                p_op = gate(crops)
+                p_op = gate(crops) if counter is None else gate.from_features(*taps)
                 called = p_op >= gate.threshold
                 entry["opacity_gate"] = {
                     "threshold": gate.threshold,
@@ -352,7 +354,6 @@ def evaluate(cfg: EvalConfig, weights: Path | None = None, progress=None) -> dic
                     "called_opaque": float(called.mean()),
                 }
             if counter is not None:
-                mass, prob = counter.predict(crops, geom)
                 logp = np.log(np.clip(prob, 1e-12, None))
                 entry["heads"][COUNTING] = _group_metrics(logp, y, meta, 1.0, called)
                 truth = np.array([m["mass_kg"] for m in meta])

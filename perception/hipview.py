@@ -90,14 +90,6 @@ def box_outline(sensors: HipSensors, data: mujoco.MjData, geoms: list[int]) -> n
     return np.array([x0, y0, x1, y1], dtype=np.float64)
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def match_detections(
     sensors: HipSensors, data: mujoco.MjData, boxes: dict[str, int], detections: np.ndarray
 ) -> list[str | None]:
@@ -129,9 +121,11 @@ def match_detections(
         )
         if not inside.any():
             if outlines is None:
+                from exolift.perception.detector import iou  # (torch: only on this path)
+
                 geoms = box_geoms(sensors.model, boxes)
                 outlines = [box_outline(sensors, data, geoms[n]) for n in names]
-            ious = [0.0 if o is None else _iou(o, np.asarray(b, float)) for o in outlines]
+            ious = [0.0 if o is None else iou(o, np.asarray(b, float)) for o in outlines]
             k = int(np.argmax(ious))
             out.append(names[k] if ious[k] >= MATCH_IOU else None)
             continue

@@ -180,13 +180,10 @@ def render(split: str, seed: int, views: int, *, workers: int = 1) -> dict:
 
 
 def _load(prefix: Path) -> tuple[np.ndarray, list[dict]]:
-    f = Path(str(prefix) + ".npz")
-    if not f.is_file():
-        raise InvalidInputError(
-            f"--data/--eval {prefix}: {f} not found; render it first "
-            "(python -m exolift.perception.opacity render ...)"
-        )
-    return np.load(f)["crops"], json.loads(Path(str(prefix) + ".json").read_text())
+    """A render's crops and labels (``_train`` checks both files exist before any work)."""
+    return np.load(str(prefix) + ".npz")["crops"], json.loads(
+        Path(str(prefix) + ".json").read_text()
+    )
 
 
 def gate_metrics(p: np.ndarray, metas: list[dict], threshold: float) -> dict:

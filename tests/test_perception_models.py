@@ -108,9 +108,9 @@ def test_a_box_whose_centre_is_out_of_the_frame_is_matched_by_its_outline():
     """Scoring: walked up to 0.8 m, the box's centre projects below the frame (v > 180) and a
     detection of its visible part contains no centre; it is still that box (its clipped
     outline overlaps the detection with IoU >= 0.5), and a detection elsewhere is no box."""
+    from exolift.perception.detector import iou
     from exolift.perception.hipview import (
         MATCH_IOU,
-        _iou,
         box_geoms,
         box_outline,
         match_detections,
@@ -127,7 +127,7 @@ def test_a_box_whose_centre_is_out_of_the_frame_is_matched_by_its_outline():
     assert centre[0, 1] > sensors.rgb_size[1]  # below the frame
     outline = box_outline(sensors, data, box_geoms(model, boxes)["box_h"])
     seen = outline + np.array([6.0, 5.0, -6.0, -2.0])  # the detector's box of what is seen
-    assert _iou(outline, seen) >= MATCH_IOU
+    assert iou(outline, seen) >= MATCH_IOU
     far = np.array([0.0, 0.0, 40.0, 40.0])
     assert match_detections(sensors, data, boxes, np.array([seen, far])) == ["box_h", None]
 
